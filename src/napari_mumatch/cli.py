@@ -1,0 +1,250 @@
+"""The ``mumatch`` command line: the engine, headless.
+
+Each subcommand lives in a small function below; user errors (:class:`MumatchError`)
+are printed as one line and exit with status 2, Ctrl-C exits with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .engine.errors import MumatchError
+
+
+class Progress:
+    """A tqdm bar on stderr, or nothing with ``--quiet``."""
+
+    def __init__(self, total: int, desc: str, quiet: bool, unit: str = "it"):
+        self.bar = None
+        if not quiet:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True)
+
+    def update(self, n: int = 1, postfix: str | None = None):
+        if self.bar is not None:
+            if postfix:
+                self.bar.set_postfix_str(postfix, refresh=False)
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def say(args, *parts):
+    if not getattr(args, "quiet", False):
+        print(*parts, flush=True)
+
+
+def _parse_labels(text: str | None):
+    if not text:
+        return None
+    try:
+        return [int(x) for x in text.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise MumatchError(f"--labels must be comma-separated integers such as 1,2,5; got {text!r}.") from None
+
+
+def _config(args):
+    from .engine.config import load_config
+
+    cfg = load_config(getattr(args, "config", None))
+    if getattr(args, "vertices", None) is not None:
+        cfg = cfg.replace("resample", n_vertices=args.vertices)
+    if getattr(args, "cache_dir", None):
+        cfg = cfg.replace("cache", folder=str(args.cache_dir))
+    if getattr(args, "no_cache", False):
+        cfg = cfg.replace("cache", enabled=False)
+    return cfg
+
+
+# --- subcommands -------------------------------------------------------------------------------
+
+
+def cmd_config(args):
+    from .engine.config import dump_config
+
+    if args.check:
+        _config(args)
+        say(args, f"{args.config}: valid")
+        return 0
+    sys.stdout.write(dump_config(_config(args)))
+    return 0
+
+
+def cmd_groom(args):
+    from .engine.workflows import groom_to_folder
+
+    cfg = _config(args)
+    if args.smooth is not None:
+        cfg = cfg.replace("groom", smooth=args.smooth)
+    if args.no_clean:
+        cfg = cfg.replace("groom", clean=False)
+    t0 = time.perf_counter()
+    bar = None
+
+    def progress(done, total, label):
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, "grooming", args.quiet, unit="label")
+        bar.update(1, postfix=f"label {label}")
+
+    try:
+        table, written = groom_to_folder(
+            args.labels_file, args.output, cfg, spacing=args.spacing, labels=_parse_labels(args.labels),
+            resample_to=args.vertices, force=args.force, progress=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    ok = sum(1 for r in table if r["status"] == "ok")
+    say(args, f"groomed {ok} of {len(table)} objects in {time.perf_counter() - t0:.1f} s -> {args.output}")
+    for r in table:
+        if r["status"] != "ok":
+            say(args, f"  label {r['label']}: {r['status']}: {r['message']}")
+    return 0 if ok else 1
+
+
+def cmd_prepare(args):
+    from .engine.atomic import check_writable
+    from .engine.mesh_io import read_mesh, write_mesh
+    from .engine.prepare import STAGES, prepare
+
+    cfg = _config(args)
+    out = Path(args.output)
+    targets = [(Path(p), out / f"{Path(p).stem}.ply") for p in args.meshes]
+    for _, dst in targets:
+        check_writable(dst, args.force)
+    bar = Progress(len(targets) * len(STAGES), "preparing", args.quiet, unit="stage")
+    rows = []
+    try:
+        for src, dst in targets:
+            t0 = time.perf_counter()
+            mesh = read_mesh(src)
+            prepared = prepare(mesh, cfg, progress=lambda s, n=src.stem: bar.update(1, postfix=f"{n}: {s}"))
+            if prepared.from_cache:
+                bar.update(len(STAGES))
+            write_mesh(dst, prepared.mesh)
+            rows.append((src, prepared, time.perf_counter() - t0))
+    finally:
+        bar.close()
+    for src, p, total in rows:
+        if p.from_cache:
+            say(args, f"{src.name}: {p.n_input_vertices} -> {p.n_vertices} vertices, from cache, {total:.2f} s")
+        else:
+            stages = ", ".join(f"{k} {v:.2f}" for k, v in p.timings.items())
+            say(args, f"{src.name}: {p.n_input_vertices} -> {p.n_vertices} vertices, {total:.2f} s ({stages} s)")
+    return 0
+
+
+def cmd_sample(args):
+    from .engine.atomic import check_writable
+    from .engine.samples import cell_volume, limb_bud_volume
+    from .engine.volumes import write_volume_tiff
+
+    out = check_writable(args.output, args.force)
+    make = {"limb-buds": limb_bud_volume, "cells": cell_volume}[args.kind]
+    labels, spacing, info = make(seed=args.seed)
+    write_volume_tiff(out, labels, spacing)
+    say(args, f"wrote {out}: {args.kind}, shape {labels.shape}, spacing (z, y, x) {tuple(spacing)}, {int(labels.max())} labels")
+    return 0
+
+
+def cmd_demo(args):
+    """Generate the sample limb-bud volume, groom it and prepare every surface."""
+    from .engine.demo import run_demo
+
+    return run_demo(args.output, force=args.force, quiet=args.quiet, vertices=args.vertices)
+
+
+# --- parser --------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mumatch",
+        description="Landmark-free 3D shape correspondence of biological objects (muMatch).",
+        epilog="Run 'mumatch COMMAND --help' for the options of a command.",
+    )
+    p.add_argument("--version", action="version", version=f"napari-mumatch {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    def common(sp, config=True):
+        sp.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+        if config:
+            sp.add_argument("--config", metavar="CFG.yml", help="YAML configuration (see 'mumatch config --dump')")
+            sp.add_argument("--cache-dir", metavar="DIR", help="cache folder (default: $MUMATCH_CACHE_DIR or the user cache dir)")
+            sp.add_argument("--no-cache", action="store_true", help="do not read or write the cache")
+        sp.add_argument("--force", action="store_true", help="overwrite existing output files")
+
+    s = sub.add_parser("demo", help="run the pipeline on built-in sample data", description=cmd_demo.__doc__)
+    s.add_argument("-o", "--output", default="mumatch-demo", help="output folder (default: mumatch-demo)")
+    s.add_argument("--vertices", type=int, default=2000, metavar="N", help="vertices per resampled surface (default 2000)")
+    common(s, config=False)
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("sample", help="write a generated sample label volume (TIFF)",
+                       description="Write a label volume generated in code, with its voxel spacing in the ImageJ metadata.")
+    s.add_argument("kind", choices=["limb-buds", "cells"], help="which sample")
+    s.add_argument("-o", "--output", required=True, metavar="OUT.tif", help="output TIFF file")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    common(s, config=False)
+    s.set_defaults(func=cmd_sample)
+
+    s = sub.add_parser("groom", help="label volume -> one surface mesh per object",
+                       description="Turn a label volume (TIFF, .npy or zarr) into one cleaned surface per label, in physical "
+                       "units and (z, y, x) order. Writes DIR/<stem>_label<id>.ply and DIR/objects.csv.")
+    s.add_argument("labels_file", metavar="LABELS", help="label volume: .tif/.tiff, .npy or .zarr")
+    s.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--spacing", type=float, nargs=3, metavar=("Z", "Y", "X"), help="voxel size (default: from the file, else 1 1 1)")
+    s.add_argument("--labels", metavar="1,2,5", help="only these labels (default: all)")
+    s.add_argument("--smooth", type=float, metavar="SIGMA", help="Gaussian smoothing of each mask in voxels (default 1.0)")
+    s.add_argument("--vertices", type=int, metavar="N", help="also resample each surface to N vertices (default: keep marching cubes resolution)")
+    s.add_argument("--no-clean", action="store_true", help="skip the pymeshfix repair")
+    common(s)
+    s.set_defaults(func=cmd_groom)
+
+    s = sub.add_parser("prepare", help="resample meshes and precompute spectra, geodesics and descriptors (cached)",
+                       description="Prepare meshes for matching: resample to N vertices, Laplace-Beltrami eigenpairs, "
+                       "geodesic distances, HKS/WKS descriptors. Writes DIR/<stem>.ply (the resampled mesh) and fills the cache.")
+    s.add_argument("meshes", nargs="+", metavar="MESH", help="mesh files (ply, obj, off, stl, vtk)")
+    s.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--vertices", type=int, metavar="N", help="vertices after resampling (default 2000)")
+    common(s)
+    s.set_defaults(func=cmd_prepare)
+
+    s = sub.add_parser("config", help="print or check the configuration",
+                       description="Print the configuration as commented YAML (defaults, or a file's values merged in).")
+    s.add_argument("--dump", action="store_true", help="print the configuration as commented YAML (the default action)")
+    s.add_argument("--check", action="store_true", help="only check the --config file and say if it is valid")
+    s.add_argument("--config", metavar="CFG.yml", help="a YAML configuration to merge over the defaults")
+    s.add_argument("--quiet", "-q", action="store_true", help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    if getattr(args, "check", False) and not getattr(args, "config", None):
+        parser.error("--check needs --config FILE")
+    try:
+        return int(args.func(args) or 0)
+    except MumatchError as exc:
+        print(f"mumatch: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mumatch: interrupted; finished outputs are kept, nothing half-written was left.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

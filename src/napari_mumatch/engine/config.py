@@ -1,0 +1,220 @@
+"""The one typed configuration object that flows through the engine.
+
+Every parameter has a default (from the muMatch paper where it gives one), a
+one-line meaning and a sensible range, kept next to the field so that
+``mumatch config --dump`` prints the whole configuration as commented YAML and
+:func:`load_config` can check a user's file: unknown keys, wrong types and
+out-of-range values are refused with a message naming the key.
+
+>>> cfg = Config()
+>>> cfg.resample.n_vertices
+2000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from .errors import ConfigError
+
+
+def param(default, help: str, range: tuple | None = None, choices: tuple | None = None):
+    """A documented configuration field (``range`` is inclusive; None means unbounded)."""
+    return field(default=default, metadata={"help": help, "range": range, "choices": choices})
+
+
+@dataclass
+class GroomConfig:
+    """Label volume -> surface meshes (marching cubes)."""
+
+    smooth: float = param(1.0, "Gaussian smoothing of each binary mask before marching cubes, in voxels (0 = none).", (0.0, 20.0))
+    margin: int = param(2, "Voxels of padding around each object's bounding box.", (1, 50))
+    clean: bool = param(True, "Repair each surface with pymeshfix (manifold, watertight, one component).")
+    min_voxels: int = param(27, "Objects with fewer voxels are reported as too small and skipped.", (1, None))
+
+
+@dataclass
+class ResampleConfig:
+    """Uniform resampling of every surface to the same vertex count."""
+
+    n_vertices: int = param(2000, "Target vertex count N of every resampled mesh (the paper's experiments use 2000).", (100, 100000))
+    clean: str = param("auto", "Clean with pymeshfix before resampling: auto (closed meshes only), always, never.",
+                       choices=("auto", "always", "never"))
+    method: str = param("acvd", "Remeshing method.", choices=("acvd",))
+    seed: int = param(0, "Random seed of the remesher.", (0, None))
+
+
+@dataclass
+class SpectralConfig:
+    """Laplace-Beltrami eigenbasis."""
+
+    n_eigen: int = param(100, "Number k_max of Laplace-Beltrami eigenpairs computed per mesh.", (10, 500))
+    laplacian: str = param("auto", "auto (libigl cotangent, robust-laplacian if not manifold), cotan, robust.",
+                           choices=("auto", "cotan", "robust"))
+
+
+@dataclass
+class GeodesicConfig:
+    """All-pairs geodesic distances."""
+
+    method: str = param("heat", "heat (heat method, one factorization) or exact (libigl, slow).", choices=("heat", "exact"))
+    heat_t_factor: float = param(1.0, "Heat method time step, as a multiple of the squared mean edge length.", (0.01, 100.0))
+    dense_max_vertices: int = param(
+        10000, "Compute the dense N x N float32 geodesic matrix only up to this N (N=2000: 16 MB; N=20000: 1.6 GB).",
+        (0, 100000))
+
+
+@dataclass
+class DescriptorConfig:
+    """Heat and wave kernel signatures (paper eqs. 3-4)."""
+
+    n_hks: int = param(50, "Number of heat kernel signature functions.", (0, 500))
+    n_wks: int = param(50, "Number of wave kernel signature functions (HKS + WKS: 100 in the paper).", (0, 500))
+    n_eigen: int = param(100, "Eigenpairs used to build the descriptors (<= spectral.n_eigen).", (2, 500))
+    wks_variance: float = param(6.0, "WKS energy bandwidth, in multiples of the energy step.", (0.1, 50.0))
+
+
+@dataclass
+class CacheConfig:
+    """On-disk cache of prepared meshes."""
+
+    enabled: bool = param(True, "Cache preparation results on disk.")
+    folder: str = param("", "Cache folder; empty = per-user cache dir, or $MUMATCH_CACHE_DIR when set.")
+
+
+@dataclass
+class Config:
+    """The whole pipeline's configuration."""
+
+    groom: GroomConfig = field(default_factory=GroomConfig)
+    resample: ResampleConfig = field(default_factory=ResampleConfig)
+    spectral: SpectralConfig = field(default_factory=SpectralConfig)
+    geodesics: GeodesicConfig = field(default_factory=GeodesicConfig)
+    descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
+    cache: CacheConfig = field(default_factory=CacheConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, section: str, **values) -> "Config":
+        """A copy with some values of one section changed (validated)."""
+        data = self.to_dict()
+        data[section].update(values)
+        return config_from_dict(data)
+
+
+def _sections(cls=Config):
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in fields(cls)}
+
+
+def _check_value(where: str, f: dataclasses.Field, hint, value):
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}.")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}.")
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}.")
+        value = float(value)
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}.")
+    lo, hi = f.metadata.get("range") or (None, None)
+    if lo is not None and value < lo or hi is not None and value > hi:
+        raise ConfigError(f"{where}: {value!r} is out of range [{lo}, {'inf' if hi is None else hi}].")
+    choices = f.metadata.get("choices")
+    if choices and value not in choices:
+        raise ConfigError(f"{where}: {value!r} is not one of {', '.join(choices)}.")
+    return value
+
+
+def _unknown(where: str, key: str, known) -> ConfigError:
+    close = difflib.get_close_matches(key, list(known), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else f"; known keys: {', '.join(known)}"
+    return ConfigError(f"unknown configuration key '{where}{key}'{hint}.")
+
+
+def config_from_dict(data: dict | None) -> Config:
+    """Build a validated :class:`Config` from nested dicts (missing keys take defaults)."""
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ConfigError("a configuration must be a mapping of sections (groom, resample, ...).")
+    sections = _sections()
+    kwargs = {}
+    for name, value in data.items():
+        if name not in sections:
+            raise _unknown("", name, sections)
+        cls = sections[name]
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            raise ConfigError(f"configuration section {name!r} must be a mapping, got {value!r}.")
+        hints = typing.get_type_hints(cls)
+        known = {f.name: f for f in fields(cls)}
+        checked = {}
+        for key, v in value.items():
+            if key not in known:
+                raise _unknown(f"{name}.", key, known)
+            checked[key] = _check_value(f"{name}.{key}", known[key], hints[key], v)
+        kwargs[name] = cls(**checked)
+    return Config(**kwargs)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a YAML configuration file (``yaml.safe_load``); None gives the defaults."""
+    import yaml
+
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read configuration {path}: {exc.strerror}.") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML{line}; check indentation and colons.") from None
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def dump_config(config: Config | None = None) -> str:
+    """The configuration as YAML with every parameter's meaning and range as comments."""
+    config = config or Config()
+    lines = ["# napari-mumatch configuration. Every key is optional; defaults shown.", ""]
+    for name in _sections():
+        section = getattr(config, name)
+        lines.append(f"# {type(section).__doc__.strip()}")
+        lines.append(f"{name}:")
+        for f in fields(section):
+            meta = f.metadata
+            note = meta["help"]
+            if meta.get("choices"):
+                note += f" Choices: {', '.join(meta['choices'])}."
+            elif meta.get("range"):
+                lo, hi = meta["range"]
+                note += f" Range: {lo} to {'inf' if hi is None else hi}."
+            lines.append(f"  # {note}")
+            lines.append(f"  {f.name}: {_yaml_scalar(getattr(section, f.name))}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _yaml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)

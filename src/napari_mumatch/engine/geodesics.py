@@ -1,0 +1,420 @@
+"""Geodesic distance matrices of triangle meshes.
+
+muMatch needs the full geodesic matrix ``G`` of every mesh (paper, section 3.1)
+for its Gaussian kernels ``exp(-G**2 / 2 sigma**2)`` and the mean surface
+distance (eq. 7). The original code used the exact MMP algorithm of libigl,
+which costs ``O(N^2 log N)``; here the default is the heat method (Crane, Weischedel
+and Wardetzky 2013), which needs one sparse factorization of the heat system and
+one of the Poisson system, both reused for every source as multi right-hand-side
+solves. :func:`exact_geodesics` keeps the exact algorithm for reference.
+
+All functions work on plain arrays: ``vertices`` (n, 3) float and ``faces``
+(m, 3) int.
+"""
+
+from __future__ import annotations
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+from .errors import MeshError, MumatchError
+
+try:  # optional: a faster sparse Cholesky than scipy's SuperLU (see _factorize)
+    import cholespy
+except ImportError:  # pragma: no cover - depends on the environment
+    cholespy = None
+
+__all__ = [
+    "heat_geodesics",
+    "exact_geodesics",
+    "mean_geodesic_distance",
+    "geodesic_memory_bytes",
+]
+
+# Default heat time is T_FACTOR * (mean edge length)**2; see benchmarks/geodesics.py.
+T_FACTOR = 1.0
+# Target working memory of one chunk of sources (float64 heat, gradient, divergence).
+_CHUNK_BYTES = 64 * 2**20
+_BOUNDARY_MODES = ("average", "neumann", "dirichlet")
+_BACKEND = "cholespy" if cholespy is not None else "scipy"
+
+
+def geodesic_memory_bytes(n: int, dtype=np.float32) -> int:
+    """Bytes taken by an ``(n, n)`` geodesic matrix of the given dtype.
+
+    Parameters
+    ----------
+    n : int
+        Number of vertices.
+    dtype : numpy dtype, optional
+        Element type of the matrix.
+
+    Returns
+    -------
+    int
+        ``n * n * itemsize``.
+    """
+    return int(n) * int(n) * np.dtype(dtype).itemsize
+
+
+def _check_inputs(vertices, faces, sources):
+    """Return float64 vertices, int64 faces and int64 sources (or None); raise MeshError."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or f.size == 0:
+        raise MeshError(
+            f"geodesics need (n, 3) vertices and (m, 3) triangles, got shapes {v.shape} and {f.shape}."
+        )
+    n = v.shape[0]
+    if f.min() < 0 or f.max() >= n:
+        raise MeshError(f"face indices out of range [0, {n}); the mesh is corrupt.")
+    used = np.zeros(n, dtype=bool)
+    used[f.ravel()] = True
+    if not used.all():
+        raise MeshError(
+            f"{int((~used).sum())} vertices belong to no triangle; remove them (clean the mesh) "
+            "before computing geodesic distances."
+        )
+    ncomp = connected_count(n, f)
+    if ncomp > 1:
+        raise MeshError(
+            f"the mesh has {ncomp} connected components, so some geodesic distances are infinite; "
+            "keep the largest component (clean the mesh) first."
+        )
+    if sources is not None:
+        sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
+        if sources.ndim != 1 or (sources.size and (sources.min() < 0 or sources.max() >= n)):
+            raise MumatchError(f"geodesic sources must be vertex indices in [0, {n}).")
+    return v, f, sources
+
+
+def connected_count(n: int, faces: np.ndarray) -> int:
+    """Number of connected components of the vertex graph of ``faces``."""
+    i = faces.ravel()
+    j = np.roll(faces, 1, axis=1).ravel()
+    adj = sp.coo_matrix((np.ones(i.size), (i, j)), shape=(n, n))
+    return int(csgraph.connected_components(adj, directed=False)[0])
+
+
+def _check_memory(rows: int, n: int, dtype, max_bytes):
+    """Raise MumatchError if a (rows, n) result would exceed ``max_bytes``."""
+    need = int(rows) * int(n) * np.dtype(dtype).itemsize
+    if max_bytes is not None and need > max_bytes:
+        raise MumatchError(
+            f"a {rows} x {n} geodesic matrix needs {need / 2**20:.0f} MiB, more than the allowed "
+            f"{max_bytes / 2**20:.0f} MiB; resample the mesh to fewer vertices or raise the limit."
+        )
+
+
+def _corner_lengths(vertices, faces):
+    """Edge lengths per face, column ``a`` opposite corner ``a`` (libigl convention)."""
+    v = vertices[faces]
+    return np.stack(
+        [
+            np.linalg.norm(v[:, 2] - v[:, 1], axis=1),
+            np.linalg.norm(v[:, 0] - v[:, 2], axis=1),
+            np.linalg.norm(v[:, 1] - v[:, 0], axis=1),
+        ],
+        axis=1,
+    )
+
+
+def _gradient_operator(faces, lengths, n):
+    """Intrinsic per-face gradient of piecewise-linear functions.
+
+    Each triangle is laid out in its own 2D frame from its three edge lengths, so
+    the same code serves the extrinsic mesh and an intrinsic Delaunay triangulation
+    (whose triangles have no 3D embedding; that is why igl.grad is not used).
+
+    Returns
+    -------
+    grad : (2 m, n) sparse csr
+        Rows ``f`` and ``m + f`` give the x and y components of the gradient
+        on face ``f``, in that face's own frame.
+    area : (m,) array
+        Triangle areas.
+    """
+    la, lb, lc = lengths.T  # opposite corners 0, 1, 2
+    # Corner 0 at the origin, corner 1 on the x axis, corner 2 above it.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x2 = np.nan_to_num((lc**2 + lb**2 - la**2) / (2 * lc))
+    y2 = np.sqrt(np.maximum(lb**2 - x2**2, 0.0))
+    area = 0.5 * lc * y2
+    p = np.zeros((faces.shape[0], 3, 2))
+    p[:, 1, 0] = lc
+    p[:, 2, 0], p[:, 2, 1] = x2, y2
+    # grad phi_a = J (p_c - p_b) / (2 area), J the +90 degree rotation, (a, b, c) cyclic.
+    e = np.roll(p, -2, axis=1) - np.roll(p, -1, axis=1)  # p_{a+2} - p_{a+1}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(area > 0, 1.0 / (2 * area), 0.0)[:, None]
+    gx = -e[:, :, 1] * scale
+    gy = e[:, :, 0] * scale
+    m = faces.shape[0]
+    rows = np.repeat(np.arange(2 * m), 3)
+    cols = np.concatenate([faces.ravel(), faces.ravel()])
+    vals = np.concatenate([gx.ravel(), gy.ravel()])
+    grad = sp.csr_matrix((vals, (rows, cols)), shape=(2 * m, n))
+    return grad, area
+
+
+def _boundary_mask(faces, n):
+    """Vertices on an edge used by exactly one face."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * n + e[:, 1]
+    uniq, count = np.unique(key, return_counts=True)
+    b = uniq[count == 1]
+    mask = np.zeros(n, dtype=bool)
+    mask[b // n] = True
+    mask[b % n] = True
+    return mask
+
+
+def _factorize(a, backend=None):
+    """Factorize a sparse symmetric positive definite matrix; return ``solve(b)``.
+
+    ``solve`` takes and returns C-ordered (n, k) float64 arrays. cholespy (a small
+    self-contained sparse Cholesky) is used when installed: its multi right-hand-side
+    solve is 2-3 times faster than SuperLU's. Otherwise scipy's SuperLU is used in
+    symmetric mode (scipy has no sparse Cholesky).
+    """
+    backend = backend or _BACKEND
+    if backend == "cholespy":
+        coo = sp.coo_matrix(a)
+        chol = cholespy.CholeskySolverD(
+            coo.shape[0],
+            coo.row.astype(np.int32),
+            coo.col.astype(np.int32),
+            coo.data.astype(np.float64),
+            cholespy.MatrixType.COO,
+        )
+
+        def solve(b):
+            b = np.ascontiguousarray(b, dtype=np.float64)
+            x = np.empty_like(b)
+            chol.solve(b, x)
+            return x
+
+        return solve
+    lu = spla.splu(
+        sp.csc_matrix(a),
+        permc_spec="COLAMD",
+        diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True},
+    )
+    return lambda b: np.ascontiguousarray(lu.solve(np.asarray(b, dtype=np.float64)))
+
+
+def _operators(vertices, faces, intrinsic):
+    """Faces, gradient, face areas and lumped mass (of the intrinsic mesh if asked)."""
+    n = vertices.shape[0]
+    if intrinsic:
+        _, lengths, faces = igl.intrinsic_delaunay_cotmatrix(vertices, faces)
+    else:
+        lengths = _corner_lengths(vertices, faces)
+    grad, area = _gradient_operator(faces, lengths, n)
+    mass = np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=n)
+    return faces, grad, area, mass
+
+
+class _HeatSolver:
+    """Factorized heat and Poisson systems of one mesh, reused for every source."""
+
+    def __init__(self, vertices, faces, t=None, boundary="average", intrinsic=False):
+        if boundary not in _BOUNDARY_MODES:
+            raise MumatchError(f"boundary must be one of {_BOUNDARY_MODES}, got {boundary!r}.")
+        n = vertices.shape[0]
+        self.n = n
+        faces, self.grad, area, mass = _operators(vertices, faces, intrinsic)
+        self.grad_t = self.grad.T.tocsr()
+        self.area = area[:, None]
+        # Stiffness (positive semi-definite cotangent Laplacian) as grad^T A grad.
+        stiff = (self.grad_t @ sp.diags(np.tile(area, 2)) @ self.grad).tocsc()
+        if t is None:
+            t = T_FACTOR * float(np.mean(_corner_lengths(vertices, faces))) ** 2
+        heat = (sp.diags(mass) + t * stiff).tocsc()
+        bmask = _boundary_mask(faces, n)
+        if not bmask.any() or boundary == "dirichlet" and bmask.all():
+            boundary = "neumann"
+        self.boundary = boundary
+        if boundary in ("average", "neumann"):
+            self.solve_neumann = _factorize(heat)
+        if boundary in ("average", "dirichlet"):
+            self.interior = np.flatnonzero(~bmask)
+            self.solve_dirichlet = _factorize(heat[self.interior][:, self.interior])
+        # Poisson: pin vertex 0 (the mesh is connected, so the reduced system is SPD;
+        # the right-hand side sums to zero, so dropping its first row loses nothing).
+        self.solve_poisson = _factorize(stiff[1:, 1:])
+
+    def heat(self, sources):
+        """Heat after one implicit step from unit impulses at ``sources``, (n, k)."""
+        k = sources.size
+        rhs = np.zeros((self.n, k))
+        rhs[sources, np.arange(k)] = 1.0
+        u = np.zeros((self.n, k))
+        if self.boundary in ("average", "neumann"):
+            u += self.solve_neumann(rhs)
+        if self.boundary in ("average", "dirichlet"):
+            u[self.interior] += self.solve_dirichlet(rhs[self.interior])
+        return u
+
+    def distances(self, sources):
+        """Geodesic distances from each source, (n, k) float64, zero at the source."""
+        k = sources.size
+        m = self.area.size
+        # Unit field X = -grad u / |grad u| (per face); Poisson: stiff phi = grad^T A X.
+        gu = self.grad @ self.heat(sources)
+        scale = np.hypot(gu[:m], gu[m:])
+        np.divide(self.area, scale, out=scale, where=scale > 0)  # |grad u| = 0: X = 0
+        scale[scale == np.inf] = 0.0
+        gu[:m] *= scale
+        gu[m:] *= scale
+        div = self.grad_t @ gu
+        phi = np.empty((self.n, k))
+        phi[0] = 0.0
+        phi[1:] = self.solve_poisson(div[1:])
+        phi -= phi[sources, np.arange(k)]
+        # -div above (X = -grad u) is folded into the sign here.
+        np.negative(phi, out=phi)
+        np.maximum(phi, 0.0, out=phi)
+        return phi
+
+
+def _default_chunk(n):
+    # Per source: heat (n), gradient (2m ~ 4n), divergence and potential (2n), float64.
+    return int(max(1, min(n, _CHUNK_BYTES // (8 * 8 * max(n, 1)))))
+
+
+def heat_geodesics(
+    vertices,
+    faces,
+    sources=None,
+    t=None,
+    dtype=np.float32,
+    chunk=None,
+    boundary="average",
+    intrinsic=False,
+    max_bytes=None,
+):
+    """Geodesic distances by the heat method (Crane et al. 2013).
+
+    The heat system ``(M + t L)`` and the Poisson system ``L`` are factorized once;
+    the sources are then solved together, ``chunk`` at a time, as dense
+    right-hand sides.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+        Vertex positions.
+    faces : (m, 3) int array
+        Triangles; the mesh must be connected with no unreferenced vertices.
+    sources : (k,) int array, optional
+        Source vertices. Default: all vertices (the full geodesic matrix).
+    t : float, optional
+        Heat time. Default ``T_FACTOR * h**2`` with ``h`` the mean edge length.
+    dtype : numpy dtype, optional
+        Element type of the result (computations are in float64).
+    chunk : int, optional
+        Sources solved together; bounds the working memory (default: ~64 MiB).
+    boundary : {"average", "neumann", "dirichlet"}, optional
+        Boundary condition of the heat step on open surfaces. "average" takes the
+        mean of the Neumann and Dirichlet solutions, as Crane et al. recommend.
+        Closed surfaces have no boundary and ignore it.
+    intrinsic : bool, optional
+        Use the intrinsic Delaunay triangulation of the mesh (more accurate on
+        meshes with obtuse or sliver triangles; a little slower).
+    max_bytes : int, optional
+        Refuse (with :class:`MumatchError`) a result larger than this many bytes.
+
+    Returns
+    -------
+    (k, n) or (n, n) ndarray of ``dtype``
+        ``D[i, j]`` is the distance from ``sources[i]`` to vertex ``j``: zero at the
+        source, never negative. The all-pairs matrix is symmetrized,
+        ``(D + D.T) / 2``, with a zero diagonal.
+    """
+    v, f, src = _check_inputs(vertices, faces, sources)
+    n = v.shape[0]
+    all_pairs = src is None
+    if all_pairs:
+        src = np.arange(n)
+    _check_memory(src.size, n, dtype, max_bytes)
+    solver = _HeatSolver(v, f, t=t, boundary=boundary, intrinsic=intrinsic)
+    chunk = _default_chunk(n) if chunk is None else max(1, int(chunk))
+    out = np.empty((src.size, n), dtype=dtype)
+    for start in range(0, src.size, chunk):
+        block = src[start : start + chunk]
+        out[start : start + block.size] = solver.distances(block).T
+    if all_pairs:
+        out += out.T.copy()
+        out *= 0.5
+        np.fill_diagonal(out, 0.0)
+    return out
+
+
+def exact_geodesics(vertices, faces, sources=None, dtype=np.float32, max_bytes=None):
+    """Exact polyhedral geodesic distances (MMP algorithm, ``igl.exact_geodesic``).
+
+    Slow (``O(n^2 log n)`` for all pairs); kept as a reference for the heat method.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+        Vertex positions.
+    faces : (m, 3) int array
+        Triangles of a connected mesh.
+    sources : (k,) int array, optional
+        Source vertices. Default: all vertices.
+    dtype : numpy dtype, optional
+        Element type of the result.
+    max_bytes : int, optional
+        Refuse (with :class:`MumatchError`) a result larger than this many bytes.
+
+    Returns
+    -------
+    (k, n) or (n, n) ndarray of ``dtype``
+        Distance from each source to every vertex (not symmetrized).
+    """
+    v, f, src = _check_inputs(vertices, faces, sources)
+    n = v.shape[0]
+    if src is None:
+        src = np.arange(n)
+    _check_memory(src.size, n, dtype, max_bytes)
+    targets = np.arange(n, dtype=np.int64)
+    out = np.empty((src.size, n), dtype=dtype)
+    for row, s in enumerate(src):
+        # libigl 2.6 binds these by keyword only in practice: positional calls return nothing.
+        out[row] = igl.exact_geodesic(V=v, F=f, VS=np.array([s], dtype=np.int64), VT=targets)
+    return out
+
+
+def mean_geodesic_distance(G, mass) -> float:
+    """Mean surface distance, muMatch paper eq. 7.
+
+    ``mu = (1 / A**2) sum_ij m_i m_j G_ij`` with ``m`` the lumped vertex areas and
+    ``A = sum_i m_i`` (a quadrature of the double integral over the surface).
+
+    Parameters
+    ----------
+    G : (n, n) array
+        Geodesic distance matrix.
+    mass : (n,) array or (n, n) diagonal sparse matrix
+        Lumped vertex areas.
+
+    Returns
+    -------
+    float
+    """
+    m = mass.diagonal() if sp.issparse(mass) else np.asarray(mass)
+    m = np.asarray(m, dtype=np.float64).ravel()
+    G = np.asarray(G)
+    if G.ndim != 2 or G.shape != (m.size, m.size):
+        raise MumatchError(
+            f"mean geodesic distance needs an (n, n) matrix and n vertex areas, got {G.shape} and {m.size}."
+        )
+    total = m.sum()
+    if not total > 0:
+        raise MumatchError("mean geodesic distance needs positive vertex areas (the mesh has zero area).")
+    return float(m @ (G @ m.astype(G.dtype, copy=False)) / total**2)

@@ -1,0 +1,205 @@
+"""Preparation of one mesh: resampling, spectral basis, geodesics, descriptors.
+
+:func:`prepare` runs every stage of paper section 3.1 (and the descriptors of
+3.2.1) on a :class:`~.mesh.Mesh` and returns a :class:`PreparedMesh` made of
+plain arrays, cached on disk by :mod:`.cache` under a hash of the input and of
+the parameters that affect it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import descriptors, geodesics, spectral
+from .cache import Cache, content_key
+from .config import Config
+from .errors import MeshError
+from .mesh import Mesh, edge_lengths
+from .mesh_io import read_mesh
+from .resample import Provenance, resample
+
+STAGES = ("resample", "laplacian", "eigenpairs", "geodesics", "descriptors")
+N_GEODESIC_SAMPLES = 256  # sources used for mu(G) when the dense matrix is not kept
+
+
+@dataclass
+class PreparedMesh:
+    """Everything the correspondence stages need about one mesh (all plain arrays).
+
+    Attributes
+    ----------
+    vertices, faces : arrays
+        The resampled mesh (N vertices), in the input's frame and units.
+    mass : (N,) array
+        Lumped vertex areas.
+    evals, evecs : (k,), (N, k) arrays
+        Laplace-Beltrami eigenpairs, mass-orthonormal.
+    geodesics : (N, N) float32 array or None
+        All-pairs geodesic distances (None above ``geodesics.dense_max_vertices``).
+    mean_geodesic : float
+        Mean geodesic distance mu(G) (paper eq. 7).
+    descriptors : (N, d) array
+        HKS then WKS signature functions.
+    provenance : Provenance
+        Links every vertex of the input file to the resampled mesh and back.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    mass: np.ndarray
+    evals: np.ndarray
+    evecs: np.ndarray
+    geodesics: np.ndarray | None
+    mean_geodesic: float
+    descriptors: np.ndarray
+    provenance: Provenance
+    n_input_vertices: int
+    report: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    from_cache: bool = False
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def area(self) -> float:
+        return float(self.mass.sum())
+
+    @property
+    def mesh(self) -> Mesh:
+        return Mesh(self.vertices, self.faces, name=self.name)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {
+            "vertices": self.vertices, "faces": self.faces, "mass": self.mass, "evals": self.evals,
+            "evecs": self.evecs, "descriptors": self.descriptors,
+            "mean_geodesic": np.float64(self.mean_geodesic), "n_input_vertices": np.int64(self.n_input_vertices),
+            "report": np.str_(json.dumps(self.report, default=str)),
+            "timings": np.str_(json.dumps(self.timings)),
+        }
+        if self.geodesics is not None:
+            arrays["geodesics"] = self.geodesics
+        arrays.update({f"prov_{k}": v for k, v in self.provenance.to_arrays().items()})
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, name: str, a: dict[str, np.ndarray], from_cache: bool = False) -> "PreparedMesh":
+        prov = Provenance.from_arrays({k[5:]: v for k, v in a.items() if k.startswith("prov_")})
+        return cls(
+            name=name, vertices=a["vertices"], faces=a["faces"], mass=a["mass"], evals=a["evals"],
+            evecs=a["evecs"], geodesics=a.get("geodesics"), mean_geodesic=float(a["mean_geodesic"]),
+            descriptors=a["descriptors"], provenance=prov, n_input_vertices=int(a["n_input_vertices"]),
+            report=json.loads(str(a["report"])), timings=json.loads(str(a["timings"])), from_cache=from_cache,
+        )
+
+
+def cache_params(config: Config) -> dict:
+    """The configuration sections that change a prepared mesh (the cache key uses them)."""
+    c = config.to_dict()
+    return {k: c[k] for k in ("resample", "spectral", "geodesics", "descriptors")}
+
+
+def _cache(config: Config, cache: Cache | None) -> Cache:
+    if cache is not None:
+        return cache
+    return Cache(config.cache.folder or None, enabled=config.cache.enabled)
+
+
+def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None, progress=None) -> PreparedMesh:
+    """Prepare a mesh for matching (cached).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The input mesh, as read from the user's file.
+    config : Config, optional
+        Pipeline parameters (defaults from the paper).
+    cache : Cache, optional
+        Where to look up and store results; default from ``config.cache``.
+    progress : callable(stage: str), optional
+        Called before each stage (for progress bars).
+    """
+    config = config or Config()
+    mesh.validate()
+    cache = _cache(config, cache)
+    key = content_key({"v": mesh.vertices, "f": mesh.faces}, cache_params(config))
+    hit = cache.load(key)
+    if hit is not None:
+        return PreparedMesh.from_arrays(mesh.name, hit, from_cache=True)
+    prepared = _compute(mesh, config, progress)
+    cache.save(key, prepared.to_arrays())
+    return prepared
+
+
+def prepare_file(path: str | Path, config: Config | None = None, cache: Cache | None = None, progress=None) -> PreparedMesh:
+    """Read a mesh file and :func:`prepare` it."""
+    return prepare(read_mesh(path), config, cache, progress)
+
+
+def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
+    timings: dict[str, float] = {}
+
+    def stage(name):
+        if progress is not None:
+            progress(name)
+        timings[name] = time.perf_counter()
+
+    def done(name):
+        timings[name] = time.perf_counter() - timings[name]
+
+    rc, sc, gc, dc = config.resample, config.spectral, config.geodesics, config.descriptors
+    stage("resample")
+    clean = {"auto": None, "always": True, "never": False}[rc.clean]
+    res, prov, rep = resample(mesh, rc.n_vertices, clean=clean, seed=rc.seed, method=rc.method)
+    done("resample")
+    v, f = res.vertices, res.faces
+
+    stage("laplacian")
+    L, mass, used = spectral.laplacian(v, f, sc.laplacian)
+    done("laplacian")
+
+    stage("eigenpairs")
+    k = min(sc.n_eigen, len(v) - 2)
+    evals, evecs = spectral.eigenpairs(L, mass, k)
+    done("eigenpairs")
+
+    stage("geodesics")
+    t = gc.heat_t_factor * float(np.mean(edge_lengths(v, f))) ** 2
+    n = len(v)
+    if n <= gc.dense_max_vertices:
+        G = _geodesics(v, f, None, gc.method, t)
+        G = np.ascontiguousarray(G, dtype=np.float32)
+        mu = geodesics.mean_geodesic_distance(G, mass)
+    else:
+        src = np.linspace(0, n - 1, N_GEODESIC_SAMPLES).astype(np.int64)
+        rows = _geodesics(v, f, src, gc.method, t)
+        mu = float(np.sum(mass[src][:, None] * rows * mass[None, :]) / (mass[src].sum() * mass.sum()))
+        G = None
+    if not np.isfinite(mu) or mu <= 0:
+        raise MeshError(f"{mesh.name}: geodesic distances are not finite after resampling; the surface may be degenerate.")
+    done("geodesics")
+
+    stage("descriptors")
+    desc = descriptors.signatures(evals, evecs, mass, dc.n_hks, dc.n_wks, dc.n_eigen, dc.wks_variance)
+    done("descriptors")
+
+    report = dict(rep)
+    report.update(laplacian=used, n_eigen=int(k), geodesics=gc.method, dense_geodesics=G is not None)
+    return PreparedMesh(
+        name=mesh.name, vertices=v, faces=f, mass=mass, evals=evals, evecs=evecs, geodesics=G,
+        mean_geodesic=float(mu), descriptors=desc, provenance=prov, n_input_vertices=mesh.n_vertices,
+        report=report, timings=timings,
+    )
+
+
+def _geodesics(v, f, sources, method, t):
+    if method == "exact":
+        return geodesics.exact_geodesics(v, f, sources=sources)
+    return geodesics.heat_geodesics(v, f, sources=sources, t=t)

@@ -1,0 +1,267 @@
+"""Point maps from functional maps and their refinement (muMatch paper, 3.2.2-3.2.3).
+
+Direction convention (as in pyFM)
+---------------------------------
+* ``C`` (``k2 x k1``) maps spectral coefficients of functions on shape 1 to shape 2.
+* ``p2p_21`` is an int array of length ``N2``: ``p2p_21[i]`` is the vertex of shape 1
+  matched to vertex ``i`` of shape 2.  It transfers functions from 1 to 2 by
+  ``f2 = f1[p2p_21]`` and is the map every function here takes and returns, unless
+  its name ends in ``_12``.  For a bijection ``invert_pointmap`` gives ``p2p_12``.
+
+Contents: nearest-neighbour and linear-assignment point maps (eqs. 12-13), the
+functional map of a point map (eq. 14), ZoomOut (Melzi et al. 2019), the product
+manifold filter (eq. 16, Vestner et al. 2017) and a geodesic distortion measure
+(eq. 19, sampled).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from .errors import MumatchError
+
+
+def _nearest(data, query):
+    """Index of the nearest row of ``data`` for each row of ``query`` (Euclidean)."""
+    return cKDTree(data).query(query, k=1, workers=-1)[1]
+
+
+def pointmap_from_fmap(C, evecs1, evecs2):
+    """Point map ``p2p_21`` from a functional map by nearest neighbours (pyFM style).
+
+    Vertex ``i`` of shape 2 goes to the vertex ``j`` of shape 1 whose embedding
+    ``evecs1[j] @ C.T`` is closest to ``evecs2[i]``.
+
+    Parameters
+    ----------
+    C : (k2, k1) functional map, shape 1 -> shape 2.
+    evecs1, evecs2 : (N1, >=k1), (N2, >=k2) eigenvectors.
+
+    Returns
+    -------
+    p2p_21 : (N2,) int array
+    """
+    k2, k1 = C.shape
+    return _nearest(evecs1[:, :k1] @ C.T, evecs2[:, :k2])
+
+
+def pointmap_12_from_fmap(C, evecs1, evecs2):
+    """Point map ``p2p_12`` (vertex of shape 2 for each vertex of shape 1) from ``C``."""
+    k2, k1 = C.shape
+    return _nearest(evecs2[:, :k2], evecs1[:, :k1] @ C.T)
+
+
+def assign(score, maximize=True):
+    """Bijective point map from a dense ``(N1, N2)`` score by linear assignment.
+
+    Parameters
+    ----------
+    score : (N1, N2) array; ``score[j, i]`` rates matching vertex ``j`` of shape 1
+        with vertex ``i`` of shape 2.
+    maximize : bool
+
+    Returns
+    -------
+    p2p_21 : (N2,) int array.  When ``N2 > N1`` the vertices left over by the
+        assignment take their best-scoring vertex.
+    """
+    rows, cols = linear_sum_assignment(score, maximize=maximize)
+    best = score.argmax(axis=0) if maximize else score.argmin(axis=0)
+    p2p = best.copy()
+    p2p[cols] = rows
+    return p2p
+
+
+def pointmap_assignment(C, evecs1, evecs2, mass1=None, cost="probability"):
+    """Bijective point map from a functional map by linear assignment (eqs. 12-13).
+
+    Parameters
+    ----------
+    C : (k2, k1) functional map, shape 1 -> shape 2.
+    evecs1, evecs2 : eigenvectors of the two shapes.
+    mass1 : (N1,) lumped areas of shape 1, used by ``cost="probability"``.
+    cost : {"probability", "distance"}
+        ``"probability"``: the paper's ``Q = A1 Phi1 C^T Phi2^T`` and
+        ``P_ji = Q_ji^2 / sum_i Q_ji^2``, maximised.  ``"distance"``: squared
+        distances between the embeddings of :func:`pointmap_from_fmap`, minimised
+        (a bijective nearest neighbour).
+
+    Returns
+    -------
+    p2p_21 : (N2,) int array
+    """
+    k2, k1 = C.shape
+    emb1, emb2 = evecs1[:, :k1] @ C.T, evecs2[:, :k2]
+    if cost == "probability":
+        q = emb1 @ emb2.T
+        if mass1 is not None:
+            q *= mass1[:, None]
+        q *= q
+        q /= np.maximum(q.sum(axis=1, keepdims=True), 1e-300)
+        return assign(q, maximize=True)
+    if cost == "distance":
+        d = (emb1**2).sum(1)[:, None] - 2 * emb1 @ emb2.T + (emb2**2).sum(1)[None]
+        return assign(d, maximize=False)
+    raise MumatchError(f"Unknown assignment cost {cost!r}; use 'probability' or 'distance'.")
+
+
+def fmap_from_pointmap(p2p_21, evecs1, evecs2, mass2=None):
+    """Functional map ``C`` (shape 1 -> 2) induced by a point map (eq. 14).
+
+    ``C = Phi2^T M2 Pi_21 Phi1`` when ``mass2`` is given (``Phi2`` mass-orthonormal),
+    else the least-squares ``pinv(Phi2) Pi_21 Phi1``.  The sizes are the numbers of
+    columns passed.
+
+    Parameters
+    ----------
+    p2p_21 : (N2,) int array
+    evecs1, evecs2 : (N1, k1), (N2, k2) eigenvectors.
+    mass2 : (N2,) lumped areas of shape 2, optional.
+
+    Returns
+    -------
+    (k2, k1) array
+    """
+    pulled = evecs1[p2p_21]
+    if mass2 is None:
+        return np.linalg.lstsq(evecs2, pulled, rcond=None)[0]
+    return evecs2.T @ (mass2[:, None] * pulled)
+
+
+def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, return_all=False):
+    """ZoomOut spectral upsampling (Melzi et al. 2019; paper eqs. 12-15).
+
+    Alternates a nearest-neighbour point map and the functional map of that point
+    map, growing the size by ``step`` each time from ``C.shape[0]`` to ``k_max``.
+
+    Parameters
+    ----------
+    C : (k, k) initial functional map, shape 1 -> shape 2.
+    evecs1, evecs2 : eigenvectors with at least ``k_max`` columns.
+    mass2 : (N2,) lumped areas of shape 2 (else least squares).
+    k_max : int
+    step : int
+    return_all : bool
+        Also return the point map of the final ``C``.
+
+    Returns
+    -------
+    C : (k_max, k_max) array, and ``p2p_21`` if ``return_all``.
+    """
+    if k_max > min(evecs1.shape[1], evecs2.shape[1]):
+        raise MumatchError(f"ZoomOut to k_max={k_max} needs that many eigenpairs; compute more or lower k_max.")
+    if step < 1:
+        raise MumatchError("ZoomOut step must be a positive integer.")
+    k = C.shape[0]
+    while k < k_max:
+        p2p = pointmap_from_fmap(C, evecs1, evecs2)
+        k = min(k + step, k_max)
+        C = fmap_from_pointmap(p2p, evecs1[:, :k], evecs2[:, :k], mass2)
+    if return_all:
+        return C, pointmap_from_fmap(C, evecs1, evecs2)
+    return C
+
+
+def farthest_point_sampling(geodesics, n, start=0):
+    """``n`` vertex indices spread by farthest-point sampling on a distance matrix."""
+    n = min(int(n), len(geodesics))
+    idx = [start]
+    dist = np.array(geodesics[start], dtype=float)
+    for _ in range(n - 1):
+        nxt = int(dist.argmax())
+        idx.append(nxt)
+        np.minimum(dist, geodesics[nxt], out=dist)
+    return np.array(idx)
+
+
+def _kernel(dist, sigma):
+    return np.exp(np.square(dist, dtype=np.float64) * (-0.5 / sigma**2))
+
+
+def pmf_sigmas(n_iter=5, start=0.5, stop=0.3):
+    """Geometric schedule of relative kernel widths for :func:`product_manifold_filter`."""
+    return np.geomspace(start, stop, n_iter) if n_iter > 1 else np.array([stop])
+
+
+def product_manifold_filter(
+    p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None
+):
+    """Product manifold filter (eq. 16): kernel density in the product space + assignment.
+
+    Each iteration builds ``F(x, y) = sum_s k1(d1(x, x_s)) k2(d2(y, y_s))`` over the
+    current correspondences ``(x_s, y_s) = (p2p_21[y_s], y_s)`` with Gaussian kernels
+    of width ``sigma * mu`` and replaces the map by the linear assignment maximising
+    ``F``: the output is a bijection when ``N1 == N2``.
+
+    Parameters
+    ----------
+    p2p_21 : (N2,) int array, the noisy initial map.
+    geodesics1, geodesics2 : (N1, N1), (N2, N2) geodesic distance matrices.
+    mu1, mu2 : float
+        Mean geodesic distances (eq. 7) of the two shapes.
+    sigmas : sequence of float
+        Kernel widths relative to ``mu``, one per iteration (the paper: a single
+        0.3; :func:`pmf_sigmas` gives a decreasing schedule).
+    n_samples : int, optional
+        Use only this many correspondences, taken at farthest-point samples of
+        shape 2 (eq. 16 allows a sparse set): ``O(N^2 n)`` instead of ``O(N^3)``.
+        ``None`` uses all of them.
+    samples : (n,) int array, optional
+        Vertices of shape 2 to use instead of farthest-point sampling.
+
+    Returns
+    -------
+    p2p_21 : (N2,) int array
+    """
+    p2p = np.asarray(p2p_21)
+    if samples is None:
+        samples = np.arange(len(geodesics2)) if n_samples is None else farthest_point_sampling(geodesics2, n_samples)
+    for s in sigmas:
+        k1 = _kernel(geodesics1[:, p2p[samples]], s * mu1)  # (N1, n)
+        k2 = _kernel(geodesics2[:, samples], s * mu2)  # (N2, n)
+        p2p = assign(k1 @ k2.T, maximize=True)
+    return p2p
+
+
+def invert_pointmap(p2p_21, n1=None):
+    """``p2p_12`` of a point map; exact for a bijection, else each vertex of shape 1
+    takes the last vertex of shape 2 mapped to it (unmapped vertices get -1)."""
+    n1 = len(p2p_21) if n1 is None else n1
+    inv = np.full(n1, -1, dtype=np.int64)
+    inv[p2p_21] = np.arange(len(p2p_21))
+    return inv
+
+
+def map_distortion(p2p_21, geodesics1, geodesics2, n_samples=2000, seed=0, scale1=None, scale2=None):
+    """Geodesic distortion of a point map (paper eq. 19, on sampled vertex pairs).
+
+    ``mean |G2(i, j) / s2 - G1(p(i), p(j)) / s1|`` over ``n_samples`` random pairs
+    ``(i, j)`` of vertices of shape 2, with ``p = p2p_21``.  The scales ``s1``, ``s2``
+    (e.g. the square roots of the areas) default to the mean geodesic distance over
+    random vertex pairs of each shape, independently of the map.  Lower is better;
+    0 for an isometry.
+
+    Parameters
+    ----------
+    p2p_21 : (N2,) int array
+    geodesics1, geodesics2 : distance matrices of the two shapes.
+    n_samples : int
+    seed : int
+    scale1, scale2 : float, optional
+
+    Returns
+    -------
+    float
+    """
+    rng = np.random.default_rng(seed)
+    n1, n2 = len(geodesics1), len(geodesics2)
+    i, j = rng.integers(0, n2, n_samples), rng.integers(0, n2, n_samples)
+    if scale1 is None:
+        scale1 = float(np.mean(geodesics1[rng.integers(0, n1, n_samples), rng.integers(0, n1, n_samples)]))
+    if scale2 is None:
+        scale2 = float(np.mean(geodesics2[i, j]))
+    g2 = np.asarray(geodesics2[i, j], float) / scale2
+    g1 = np.asarray(geodesics1[p2p_21[i], p2p_21[j]], float) / scale1
+    return float(np.mean(np.abs(g2 - g1)))
