@@ -55,3 +55,10 @@ def test_yaml_is_loaded_safely(tmp_path):
     p.write_text("resample: !!python/object/apply:os.system ['echo pwned']\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(p)
+
+
+def test_docs_configuration_page_is_current():
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
+    assert dump_config() in page, "regenerate docs/configuration.md from `mumatch config --dump`"
