@@ -119,6 +119,7 @@ class Prepared:
         self.kernels = fm.spectral_kernels(self.geodesics, self.evecs, self.mass, args.k_max, mu=self.mu)
         self.jm = {}
         self.ops = {}
+        self.fps = rf.farthest_point_sampling(self.geodesics, args.zo_sub) if args.zo_sub else None
 
     def jmats(self, k):
         if k not in self.jm:
@@ -152,7 +153,8 @@ def match(s1, s2, args, sign):
         t["eq11"] = time.perf_counter() - t0
         out["eq11"] = rf.pointmap_from_fmap(C, s1.evecs, s2.evecs)
     t0 = time.perf_counter()
-    Cz, p2p = rf.zoomout(C, s1.evecs, s2.evecs, s2.mass, k_max=args.k_max, step=args.step, return_all=True)
+    sub = (s1.fps, s2.fps) if args.zo_sub else None
+    Cz, p2p = rf.zoomout(C, s1.evecs, s2.evecs, s2.mass, args.k_max, args.step, subsample=sub, return_all=True)
     t["zo"] = time.perf_counter() - t0
     out["zo"] = p2p
     if args.pmf:
@@ -252,6 +254,7 @@ def main():
     p.add_argument("--k", type=int, default=8)
     p.add_argument("--k-max", type=int, default=100)
     p.add_argument("--step", type=int, default=1)
+    p.add_argument("--zo-sub", type=int, default=0)
     p.add_argument("--n-wks", type=int, default=100)
     p.add_argument("--n-hks", type=int, default=0)
     p.add_argument("--w-lap", type=float, default=1e-2)

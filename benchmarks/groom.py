@@ -5,7 +5,8 @@
     smoothing strengths.
 (b) A 256^3 volume with 40 cell-like labels: total grooming time and the
     split between stages (find_objects, smoothing, marching cubes, largest
-    component, pymeshfix cleaning + orientation).
+    component, validity check / pymeshfix cleaning + orientation).
+(c) Generation time of the default sample volumes.
 
 Run: ``PYTHONPATH=src python benchmarks/groom.py`` (``--quick`` skips (b)).
 """
@@ -20,6 +21,7 @@ from scipy import ndimage as ndi
 
 from napari_mumatch.engine import samples
 from napari_mumatch.engine.grooming import groom_labels
+from napari_mumatch.engine.repair import clean_mesh
 
 
 def accuracy_table():
@@ -46,7 +48,7 @@ def accuracy_table():
 def speed(smooth: float):
     t0 = time.perf_counter()
     labels, spacing, _ = samples.cell_volume(n_cells=40, shape=(256, 256, 256), spacing=(1.0, 1.0, 1.0),
-                                             radius=20.0, seed=0)
+                                             radius=24.0, seed=0)
     t_gen = time.perf_counter() - t0
     t0 = time.perf_counter()
     ndi.find_objects(labels)
@@ -66,6 +68,18 @@ def speed(smooth: float):
     for k, v in stages.items():
         print(f"    {k:>16} {v:7.2f} s")
     print(f"    statuses: {sorted({o.status for o in objs})}")
+    t0 = time.perf_counter()
+    for o in objs:
+        clean_mesh(o.mesh)
+    print(f"    (running pymeshfix clean_mesh on every mesh instead would take {time.perf_counter() - t0:.2f} s)")
+
+
+def sample_times():
+    print("\n(c) sample generation (defaults)")
+    for fn in (samples.limb_bud_volume, samples.cell_volume):
+        t0 = time.perf_counter()
+        labels, spacing, _ = fn()
+        print(f"    {fn.__name__:>16} {str(labels.shape):>16} spacing {spacing}: {time.perf_counter() - t0:.2f} s")
 
 
 def main():
@@ -73,6 +87,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="accuracy table only")
     args = ap.parse_args()
     accuracy_table()
+    sample_times()
     if not args.quick:
         speed(0.0)
         speed(1.0)

@@ -72,8 +72,11 @@ def pair():
     v1, f1 = bumpy()
     v2, f2, perm = copy_of(v1, f1)
     s1, s2 = spectral(v1, f1), spectral(v2, f2)
-    return dict(v1=v1, f1=f1, v2=v2, f2=f2, perm=perm, s1=s1, s2=s2,
-                d1=wks_like(s1[0], s1[1]), d2=wks_like(s2[0], s2[1]))
+    # WKS is blind to eigenvector signs; extra transported functions (the original
+    # coordinates, smooth) pin the antisymmetric part down so the exact answer is unique.
+    d1 = np.hstack([wks_like(s1[0], s1[1]), v1])
+    d2 = np.hstack([wks_like(s2[0], s2[1]), v1[perm]])
+    return dict(v1=v1, f1=f1, v2=v2, f2=f2, perm=perm, s1=s1, s2=s2, d1=d1, d2=d2)
 
 
 def sign_matrix(evecs1, evecs2, perm, mass2):
@@ -118,7 +121,7 @@ def test_orientation_term_picks_reflection(pair):
     ev1, ph1, m1 = pair["s1"]
     v3, f3, perm3 = copy_of(pair["v1"], pair["f1"], seed=3, mirror=True)
     ev3, ph3, m3 = spectral(v3, f3)
-    d3 = wks_like(ev3, ph3)
+    d3 = np.hstack([wks_like(ev3, ph3), pair["v1"][perm3]])
     k = 8
     ops = (fm.orientation_operators(pair["d1"][:, :5], pair["v1"], pair["f1"], ph1, m1, k),
            fm.orientation_operators(d3[:, :5], v3, f3, ph3, m3, k))

@@ -157,7 +157,7 @@ def cmd_sample(args):
 
 def cmd_demo(args):
     """Generate the sample limb-bud volume, groom it and prepare every surface."""
-    from .engine.demo import run_demo
+    from .demo import run_demo
 
     return run_demo(args.output, force=args.force, quiet=args.quiet, vertices=args.vertices)
 

@@ -17,10 +17,10 @@ from __future__ import annotations
 import igl
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from .errors import MeshError, MumatchError
+from .mesh import boundary_edges, connected_components, is_edge_manifold
 
 try:  # optional: a faster sparse Cholesky than scipy's SuperLU (see _factorize)
     import cholespy
@@ -35,10 +35,11 @@ __all__ = [
 ]
 
 # Default heat time is T_FACTOR * (mean edge length)**2; see benchmarks/geodesics.py.
-T_FACTOR = 1.0
-# Target working memory of one chunk of sources (float64 heat, gradient, divergence).
-_CHUNK_BYTES = 64 * 2**20
-_BOUNDARY_MODES = ("average", "neumann", "dirichlet")
+T_FACTOR = 0.5
+# Working memory of one chunk of sources (float64 heat, gradient, divergence): small
+# chunks stay in cache and were fastest (N = 2000: 32 sources, 0.22 s vs 0.56 s for all).
+_CHUNK_BYTES = 4 * 2**20
+_BOUNDARY_MODES = ("average", "neumann")
 _BACKEND = "cholespy" if cholespy is not None else "scipy"
 
 
@@ -78,7 +79,7 @@ def _check_inputs(vertices, faces, sources):
             f"{int((~used).sum())} vertices belong to no triangle; remove them (clean the mesh) "
             "before computing geodesic distances."
         )
-    ncomp = connected_count(n, f)
+    ncomp = int(connected_components(n, f).max()) + 1
     if ncomp > 1:
         raise MeshError(
             f"the mesh has {ncomp} connected components, so some geodesic distances are infinite; "
@@ -89,14 +90,6 @@ def _check_inputs(vertices, faces, sources):
         if sources.ndim != 1 or (sources.size and (sources.min() < 0 or sources.max() >= n)):
             raise MumatchError(f"geodesic sources must be vertex indices in [0, {n}).")
     return v, f, sources
-
-
-def connected_count(n: int, faces: np.ndarray) -> int:
-    """Number of connected components of the vertex graph of ``faces``."""
-    i = faces.ravel()
-    j = np.roll(faces, 1, axis=1).ravel()
-    adj = sp.coo_matrix((np.ones(i.size), (i, j)), shape=(n, n))
-    return int(csgraph.connected_components(adj, directed=False)[0])
 
 
 def _check_memory(rows: int, n: int, dtype, max_bytes):
@@ -162,17 +155,12 @@ def _gradient_operator(faces, lengths, n):
 
 def _boundary_mask(faces, n):
     """Vertices on an edge used by exactly one face."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    key = e[:, 0] * n + e[:, 1]
-    uniq, count = np.unique(key, return_counts=True)
-    b = uniq[count == 1]
     mask = np.zeros(n, dtype=bool)
-    mask[b // n] = True
-    mask[b % n] = True
+    mask[boundary_edges(faces).ravel()] = True
     return mask
 
 
-def _factorize(a, backend=None):
+def _factorize(a):
     """Factorize a sparse symmetric positive definite matrix; return ``solve(b)``.
 
     ``solve`` takes and returns C-ordered (n, k) float64 arrays. cholespy (a small
@@ -180,8 +168,7 @@ def _factorize(a, backend=None):
     solve is 2-3 times faster than SuperLU's. Otherwise scipy's SuperLU is used in
     symmetric mode (scipy has no sparse Cholesky).
     """
-    backend = backend or _BACKEND
-    if backend == "cholespy":
+    if _BACKEND == "cholespy":
         coo = sp.coo_matrix(a)
         chol = cholespy.CholeskySolverD(
             coo.shape[0],
@@ -222,9 +209,7 @@ def _operators(vertices, faces, intrinsic):
 class _HeatSolver:
     """Factorized heat and Poisson systems of one mesh, reused for every source."""
 
-    def __init__(self, vertices, faces, t=None, boundary="average", intrinsic=False):
-        if boundary not in _BOUNDARY_MODES:
-            raise MumatchError(f"boundary must be one of {_BOUNDARY_MODES}, got {boundary!r}.")
+    def __init__(self, vertices, faces, t, boundary="average", intrinsic=False):
         n = vertices.shape[0]
         self.n = n
         faces, self.grad, area, mass = _operators(vertices, faces, intrinsic)
@@ -232,16 +217,12 @@ class _HeatSolver:
         self.area = area[:, None]
         # Stiffness (positive semi-definite cotangent Laplacian) as grad^T A grad.
         stiff = (self.grad_t @ sp.diags(np.tile(area, 2)) @ self.grad).tocsc()
-        if t is None:
-            t = T_FACTOR * float(np.mean(_corner_lengths(vertices, faces))) ** 2
         heat = (sp.diags(mass) + t * stiff).tocsc()
         bmask = _boundary_mask(faces, n)
-        if not bmask.any() or boundary == "dirichlet" and bmask.all():
-            boundary = "neumann"
-        self.boundary = boundary
-        if boundary in ("average", "neumann"):
-            self.solve_neumann = _factorize(heat)
-        if boundary in ("average", "dirichlet"):
+        self.solve_neumann = _factorize(heat)
+        self.interior = None
+        if boundary == "average" and bmask.any() and not bmask.all():
+            # Dirichlet heat: u = 0 on the boundary, solved on the interior vertices.
             self.interior = np.flatnonzero(~bmask)
             self.solve_dirichlet = _factorize(heat[self.interior][:, self.interior])
         # Poisson: pin vertex 0 (the mesh is connected, so the reduced system is SPD;
@@ -253,10 +234,11 @@ class _HeatSolver:
         k = sources.size
         rhs = np.zeros((self.n, k))
         rhs[sources, np.arange(k)] = 1.0
-        u = np.zeros((self.n, k))
-        if self.boundary in ("average", "neumann"):
-            u += self.solve_neumann(rhs)
-        if self.boundary in ("average", "dirichlet"):
+        u = self.solve_neumann(rhs)
+        if self.interior is not None:
+            # Average of the Neumann and Dirichlet solutions (the factor 1/2 does not
+            # matter: only the direction of grad u is used). A boundary source has no
+            # Dirichlet part and gets the Neumann solution alone.
             u[self.interior] += self.solve_dirichlet(rhs[self.interior])
         return u
 
@@ -266,9 +248,11 @@ class _HeatSolver:
         m = self.area.size
         # Unit field X = -grad u / |grad u| (per face); Poisson: stiff phi = grad^T A X.
         gu = self.grad @ self.heat(sources)
-        scale = np.hypot(gu[:m], gu[m:])
-        np.divide(self.area, scale, out=scale, where=scale > 0)  # |grad u| = 0: X = 0
-        scale[scale == np.inf] = 0.0
+        scale = gu[:m] * gu[:m]
+        scale += gu[m:] * gu[m:]
+        np.sqrt(scale, out=scale)
+        scale += 1e-300  # a face where u is flat gets X = 0 rather than NaN
+        np.divide(self.area, scale, out=scale)
         gu[:m] *= scale
         gu[m:] *= scale
         div = self.grad_t @ gu
@@ -284,7 +268,7 @@ class _HeatSolver:
 
 def _default_chunk(n):
     # Per source: heat (n), gradient (2m ~ 4n), divergence and potential (2n), float64.
-    return int(max(1, min(n, _CHUNK_BYTES // (8 * 8 * max(n, 1)))))
+    return int(min(n, max(8, _CHUNK_BYTES // (8 * 8 * max(n, 1)))))
 
 
 def heat_geodesics(
@@ -295,7 +279,9 @@ def heat_geodesics(
     dtype=np.float32,
     chunk=None,
     boundary="average",
-    intrinsic=False,
+    *,
+    t_factor=None,
+    intrinsic=True,
     max_bytes=None,
 ):
     """Geodesic distances by the heat method (Crane et al. 2013).
@@ -313,18 +299,27 @@ def heat_geodesics(
     sources : (k,) int array, optional
         Source vertices. Default: all vertices (the full geodesic matrix).
     t : float, optional
-        Heat time. Default ``T_FACTOR * h**2`` with ``h`` the mean edge length.
+        Heat time (in squared length units). Default ``t_factor * h**2`` with ``h``
+        the mean edge length.
     dtype : numpy dtype, optional
         Element type of the result (computations are in float64).
     chunk : int, optional
-        Sources solved together; bounds the working memory (default: ~64 MiB).
-    boundary : {"average", "neumann", "dirichlet"}, optional
+        Sources solved together; bounds the working memory (default: ~4 MiB,
+        at least 8 sources).
+    boundary : {"average", "neumann"}, optional
         Boundary condition of the heat step on open surfaces. "average" takes the
-        mean of the Neumann and Dirichlet solutions, as Crane et al. recommend.
+        mean of the Neumann and Dirichlet (zero on the boundary) solutions, as
+        Crane et al. recommend; it is the more accurate on the TEETH meshes.
         Closed surfaces have no boundary and ignore it.
+    t_factor : float, optional
+        Heat time relative to ``h**2`` when ``t`` is not given (default
+        :data:`T_FACTOR`; smaller is more accurate on clean meshes, larger is
+        smoother and more robust to noise).
     intrinsic : bool, optional
-        Use the intrinsic Delaunay triangulation of the mesh (more accurate on
-        meshes with obtuse or sliver triangles; a little slower).
+        Build the operators on the intrinsic Delaunay triangulation of the mesh
+        (``igl.intrinsic_delaunay_cotmatrix``, same surface, better triangles):
+        more accurate on meshes with obtuse or sliver triangles, identical on
+        Delaunay meshes, and it costs a few milliseconds. Default True.
     max_bytes : int, optional
         Refuse (with :class:`MumatchError`) a result larger than this many bytes.
 
@@ -341,7 +336,13 @@ def heat_geodesics(
     if all_pairs:
         src = np.arange(n)
     _check_memory(src.size, n, dtype, max_bytes)
-    solver = _HeatSolver(v, f, t=t, boundary=boundary, intrinsic=intrinsic)
+    if boundary not in _BOUNDARY_MODES:
+        raise MumatchError(f"boundary must be one of {_BOUNDARY_MODES}, got {boundary!r}.")
+    if t is None:
+        t = (T_FACTOR if t_factor is None else t_factor) * igl.avg_edge_length(v, f) ** 2
+    if not (np.isfinite(t) and t > 0):
+        raise MumatchError(f"the heat time must be a positive number, got {t} (check t or t_factor).")
+    solver = _HeatSolver(v, f, float(t), boundary=boundary, intrinsic=intrinsic)
     chunk = _default_chunk(n) if chunk is None else max(1, int(chunk))
     out = np.empty((src.size, n), dtype=dtype)
     for start in range(0, src.size, chunk):
@@ -379,6 +380,12 @@ def exact_geodesics(vertices, faces, sources=None, dtype=np.float32, max_bytes=N
     """
     v, f, src = _check_inputs(vertices, faces, sources)
     n = v.shape[0]
+    if not is_edge_manifold(f):
+        # igl.exact_geodesic crashes the interpreter on such meshes.
+        raise MeshError(
+            "exact geodesics need an edge-manifold mesh (no edge shared by 3+ triangles); "
+            "clean the mesh first or use the heat method."
+        )
     if src is None:
         src = np.arange(n)
     _check_memory(src.size, n, dtype, max_bytes)

@@ -4,7 +4,8 @@ For each label: crop to its bounding box plus a margin (zero padded, so
 objects cut by the volume border still close), optionally smooth the binary
 mask, extract the surface with marching cubes (scikit-image, Lewiner) using the
 voxel ``spacing``, keep the largest connected component, clean it with
-pymeshfix and orient it outward.
+pymeshfix (only if it is not already a closed manifold: see
+:func:`_is_valid_closed`) and orient it outward.
 
 Coordinates
 -----------
@@ -40,10 +41,11 @@ from scipy import ndimage as ndi
 from skimage.measure import marching_cubes
 
 from .errors import CancelledError, MeshError, VolumeError
-from .mesh import Mesh, enclosed_volume, largest_component, surface_area
-from .repair import clean_mesh, is_closed
+from .mesh import Mesh, enclosed_volume, face_areas, largest_component, surface_area
+from .repair import clean_mesh
 
-__all__ = ["GroomedObject", "groom_labels", "groom_label", "objects_table", "smoothing_sigma", "TABLE_COLUMNS"]
+__all__ = ["GroomedObject", "groom_labels", "groom_label", "objects_table", "smoothing_sigma",
+           "TABLE_COLUMNS", "RECOMMENDED_SMOOTH"]
 
 #: Columns of :func:`objects_table` (objects.csv).
 TABLE_COLUMNS = ("label", "vertices", "faces", "area", "volume", "components_removed",
@@ -124,7 +126,9 @@ def groom_label(labels: np.ndarray, label: int, spacing=(1.0, 1.0, 1.0), bbox=No
         Gaussian smoothing of the mask, in voxels of the coarsest axis (0: none;
         1 recommended for accurate area, see the module docstring).
     clean : bool
-        Repair with pymeshfix (manifold, watertight, one component).
+        Repair with pymeshfix (manifold, watertight, one component) when the
+        marching-cubes surface is not already closed, edge-manifold,
+        consistently oriented and free of degenerate faces.
     min_vertices : int
         Objects whose marching-cubes mesh has fewer vertices are "too small".
     n_vertices : int, optional
@@ -161,7 +165,7 @@ def groom_label(labels: np.ndarray, label: int, spacing=(1.0, 1.0, 1.0), bbox=No
     if smooth > 0:
         field_ = ndi.gaussian_filter(field_, sigma, mode="constant", cval=0.0)
         level = _volume_preserving_level(field_, n_vox)
-    timings["smooth"] = time.perf_counter() - t0
+    timings["crop_smooth"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     need = _min_vertices(min_vertices, n_vertices)
@@ -185,15 +189,14 @@ def groom_label(labels: np.ndarray, label: int, spacing=(1.0, 1.0, 1.0), bbox=No
     mesh, removed = largest_component(mesh)
     timings["components"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if clean:
+    watertight = _is_valid_closed(mesh)
+    if clean and not watertight:
         try:
             mesh, report = clean_mesh(mesh, fill_holes=True)
         except MeshError as exc:
             return GroomedObject(label, voxels=n_vox, touches_border=bool(border), status="failed", message=str(exc))
         removed += report.components_removed
         watertight = report.watertight
-    else:
-        watertight = is_closed(mesh)
     mesh.name = f"label{label}"
     vol = enclosed_volume(mesh.vertices, mesh.faces)
     if vol < 0:  # orient outward: positive enclosed volume
@@ -283,6 +286,28 @@ def _bounding_boxes(labels: np.ndarray) -> dict:
     offset = 0 if values[0] == 0 else 1  # compact value of values[0]
     compact = (inv.reshape(labels.shape) + offset).astype(np.int32)
     return {int(values[j + 1 - offset]): s for j, s in enumerate(ndi.find_objects(compact)) if s is not None}
+
+
+def _is_valid_closed(mesh: Mesh) -> bool:
+    """True when every edge has exactly two faces, used once in each direction, and no face is degenerate.
+
+    Marching cubes on a zero-padded crop almost always gives such a surface
+    (closed, edge-manifold, consistently oriented); pymeshfix then changes
+    nothing but costs ~0.3 s per object, most of the grooming time, so
+    :func:`groom_label` only runs it on meshes that fail this check. The edge
+    counts use one integer key per edge (faster than unique rows).
+    """
+    f, n = mesh.faces, np.int64(mesh.n_vertices)
+    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    directed = d[:, 0] * n + d[:, 1]
+    if len(np.unique(directed)) != len(directed):  # an edge used twice in one direction
+        return False
+    lo, hi = d.min(axis=1), d.max(axis=1)
+    _, counts = np.unique(lo * n + hi, return_counts=True)
+    if np.any(counts != 2):  # boundary or non-manifold edge
+        return False
+    scale = float(np.ptp(mesh.vertices, axis=0).max()) or 1.0
+    return bool(face_areas(mesh.vertices, f).min() > 1e-12 * scale * scale)
 
 
 def _bbox_of(labels: np.ndarray, label: int):

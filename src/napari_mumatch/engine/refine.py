@@ -23,9 +23,19 @@ from scipy.spatial import cKDTree
 from .errors import MumatchError
 
 
-def _nearest(data, query):
-    """Index of the nearest row of ``data`` for each row of ``query`` (Euclidean)."""
-    return cKDTree(data).query(query, k=1, workers=-1)[1]
+def _nearest(data, query, chunk=2048):
+    """Index of the nearest row of ``data`` for each row of ``query`` (Euclidean).
+
+    A k-d tree (scipy) in low dimension; above 16 dimensions spectral embeddings
+    make it slower than brute force, done here in BLAS-sized chunks.
+    """
+    if data.shape[1] <= 16:
+        return cKDTree(data).query(query, k=1, workers=-1)[1]
+    sq = np.einsum("ij,ij->i", data, data)
+    out = np.empty(len(query), dtype=np.int64)
+    for s in range(0, len(query), chunk):
+        out[s : s + chunk] = np.argmin(sq[None] - 2 * query[s : s + chunk] @ data.T, axis=1)
+    return out
 
 
 def pointmap_from_fmap(C, evecs1, evecs2):
@@ -130,7 +140,7 @@ def fmap_from_pointmap(p2p_21, evecs1, evecs2, mass2=None):
     return evecs2.T @ (mass2[:, None] * pulled)
 
 
-def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, return_all=False):
+def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, return_all=False):
     """ZoomOut spectral upsampling (Melzi et al. 2019; paper eqs. 12-15).
 
     Alternates a nearest-neighbour point map and the functional map of that point
@@ -143,8 +153,12 @@ def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, return_all=False):
     mass2 : (N2,) lumped areas of shape 2 (else least squares).
     k_max : int
     step : int
+    subsample : tuple of two int arrays, optional
+        Vertex subsets ``(idx1, idx2)`` (e.g. farthest-point samples) on which the
+        intermediate point maps are computed, with least-squares functional maps
+        (as in the ZoomOut paper): much faster, the last map is at full resolution.
     return_all : bool
-        Also return the point map of the final ``C``.
+        Also return the full-resolution point map ``p2p_21`` of the final ``C``.
 
     Returns
     -------
@@ -154,11 +168,14 @@ def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, return_all=False):
         raise MumatchError(f"ZoomOut to k_max={k_max} needs that many eigenpairs; compute more or lower k_max.")
     if step < 1:
         raise MumatchError("ZoomOut step must be a positive integer.")
+    ph1, ph2, m2 = evecs1, evecs2, mass2
+    if subsample is not None:
+        ph1, ph2, m2 = evecs1[subsample[0]], evecs2[subsample[1]], None
     k = C.shape[0]
     while k < k_max:
-        p2p = pointmap_from_fmap(C, evecs1, evecs2)
+        p2p = pointmap_from_fmap(C, ph1, ph2)
         k = min(k + step, k_max)
-        C = fmap_from_pointmap(p2p, evecs1[:, :k], evecs2[:, :k], mass2)
+        C = fmap_from_pointmap(p2p, ph1[:, :k], ph2[:, :k], m2)
     if return_all:
         return C, pointmap_from_fmap(C, evecs1, evecs2)
     return C
@@ -239,9 +256,9 @@ def map_distortion(p2p_21, geodesics1, geodesics2, n_samples=2000, seed=0, scale
 
     ``mean |G2(i, j) / s2 - G1(p(i), p(j)) / s1|`` over ``n_samples`` random pairs
     ``(i, j)`` of vertices of shape 2, with ``p = p2p_21``.  The scales ``s1``, ``s2``
-    (e.g. the square roots of the areas) default to the mean geodesic distance over
-    random vertex pairs of each shape, independently of the map.  Lower is better;
-    0 for an isometry.
+    (e.g. ``mu`` of eq. 7 or the square roots of the areas) default to the mean of
+    each distance matrix, independently of the map.  Lower is better; 0 for an
+    isometry (up to scale).
 
     Parameters
     ----------
@@ -256,12 +273,10 @@ def map_distortion(p2p_21, geodesics1, geodesics2, n_samples=2000, seed=0, scale
     float
     """
     rng = np.random.default_rng(seed)
-    n1, n2 = len(geodesics1), len(geodesics2)
+    n2 = len(geodesics2)
     i, j = rng.integers(0, n2, n_samples), rng.integers(0, n2, n_samples)
-    if scale1 is None:
-        scale1 = float(np.mean(geodesics1[rng.integers(0, n1, n_samples), rng.integers(0, n1, n_samples)]))
-    if scale2 is None:
-        scale2 = float(np.mean(geodesics2[i, j]))
+    scale1 = float(np.mean(geodesics1, dtype=np.float64)) if scale1 is None else scale1
+    scale2 = float(np.mean(geodesics2, dtype=np.float64)) if scale2 is None else scale2
     g2 = np.asarray(geodesics2[i, j], float) / scale2
     g1 = np.asarray(geodesics1[p2p_21[i], p2p_21[j]], float) / scale1
     return float(np.mean(np.abs(g2 - g1)))

@@ -54,6 +54,8 @@ ACVD_OVERSAMPLING = 3.0
 #: Faces below this fraction of the mean face area count as degenerate.
 DEGENERATE_AREA = 1e-3
 COUNT_TOLERANCE = 0.01
+#: On open surfaces, only holes with at most this many edges are filled.
+MAX_HOLE_EDGES = 24
 
 
 # --------------------------------------------------------------------------- fast edge helpers
@@ -159,59 +161,62 @@ def _interpolate(values, n_expected, corners, bary):
     if values.shape[:1] != (n_expected,):
         raise MeshError(f"expected one value per vertex ({n_expected}), got an array of shape {values.shape}.")
     picked = values[corners]  # (n, 3) or (n, 3, d)
-    w = bary if values.ndim == 1 else bary[:, :, None]
+    w = bary if values.ndim == 1 else bary.reshape(bary.shape + (1,) * (values.ndim - 1))
     return (picked * w).sum(axis=1)
 
 
-def closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
-    """Closest point on a triangle mesh: face index, barycentric weights, position.
+class _Surface:
+    """Closest-point queries on a triangle mesh (libigl AABB tree, built once).
 
-    Degenerate (zero-area) faces are skipped, so the weights are always finite.
+    Zero-area faces are left out, so barycentric weights are always finite.
     """
-    import igl
 
-    good = np.flatnonzero(face_areas(vertices, faces) > 0)
-    if len(good) == 0:
-        raise MeshError("every face of the mesh has zero area; the surface is degenerate.")
-    f = np.ascontiguousarray(faces[good])
-    _, fi, cp = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64), vertices, f)
-    tri = vertices[f[fi]]
-    bary = igl.barycentric_coordinates(cp, tri[:, 0].copy(), tri[:, 1].copy(), tri[:, 2].copy())
-    bary = np.clip(bary, 0.0, 1.0)
-    bary /= bary.sum(axis=1, keepdims=True)
-    return good[fi], bary, cp
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        import igl
+
+        self.v = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = faces
+        self.good = np.flatnonzero(face_areas(self.v, faces) > 0)
+        if len(self.good) == 0:
+            raise MeshError("every face of the mesh has zero area; the surface is degenerate.")
+        self.f = np.ascontiguousarray(faces[self.good], dtype=np.int64)
+        self.tree = igl.AABB()
+        self.tree.init(self.v, self.f)
+
+    def closest(self, points: np.ndarray):
+        """Face index (into the full face array), barycentric weights, closest point."""
+        import igl
+
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        _, fi, cp = self.tree.squared_distance(self.v, self.f, pts)
+        tri = self.v[self.f[fi]]
+        bary = igl.barycentric_coordinates(cp, tri[:, 0].copy(), tri[:, 1].copy(), tri[:, 2].copy())
+        bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, 1.0)
+        bary /= bary.sum(axis=1, keepdims=True)
+        return self.good[fi], bary, np.asarray(cp)
 
 
-def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
-    """Quality figures of a triangle mesh (plain Python numbers)."""
-    n = len(vertices)
-    e, counts = _unique_edges(faces, n)
-    el = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
-    t = vertices[faces]
-    ang = []
-    for i in range(3):
-        a, b = t[:, (i + 1) % 3] - t[:, i], t[:, (i + 2) % 3] - t[:, i]
-        cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-300)
-        ang.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
-    area = face_areas(vertices, faces)
-    labels = _components(faces, n)
-    return {
-        "vertices": int(len(vertices)),
-        "faces": int(len(faces)),
-        "edge_cv": float(el.std() / el.mean()),
-        "min_angle": float(np.min(ang)),
-        "min_area_ratio": float(area.min() / area.mean()),
-        "manifold": bool(_is_manifold(faces, n)),
-        "components": int(len(np.unique(labels[faces.ravel()]))),
-        "boundary_edges": int(np.sum(counts == 1)),
-        "oriented": bool(is_consistently_oriented(faces)),
-    }
+def closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """Closest point of each query on a triangle mesh.
+
+    Returns
+    -------
+    face : (p,) int
+        Index of the closest face (zero-area faces are never returned).
+    bary : (p, 3) float
+        Barycentric weights of the closest point in that face (sum to 1).
+    point : (p, 3) float
+        The closest point.
+    """
+    return _Surface(vertices, faces).closest(points)
 
 
 def is_consistently_oriented(faces: np.ndarray) -> bool:
     """True when no directed edge is used twice (neighbouring faces agree)."""
+    n = int(faces.max()) + 1
     he = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return len(np.unique(he, axis=0)) == len(he)
+    code = he[:, 0] * n + he[:, 1]
+    return len(np.unique(code)) == len(code)
 
 
 def _is_manifold(faces, n):
@@ -223,11 +228,41 @@ def _is_manifold(faces, n):
     return bool(igl.is_vertex_manifold(faces)[used].all())
 
 
+def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """Quality figures of a triangle mesh, as plain Python numbers.
+
+    Keys: vertices, faces, edge_cv (std/mean of edge lengths), min_angle
+    (degrees), min_area_ratio (smallest face area / mean), manifold,
+    components, boundary_edges, oriented.
+    """
+    n = len(vertices)
+    e, counts = _unique_edges(faces, n)
+    el = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    t = vertices[faces]
+    cos = []
+    for i in range(3):
+        a, b = t[:, (i + 1) % 3] - t[:, i], t[:, (i + 2) % 3] - t[:, i]
+        cos.append(np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-300))
+    area = face_areas(vertices, faces)
+    labels = _components(faces, n)
+    return {
+        "vertices": int(n),
+        "faces": int(len(faces)),
+        "edge_cv": float(el.std() / el.mean()),
+        "min_angle": float(np.degrees(np.arccos(np.clip(np.max(cos), -1, 1)))),
+        "min_area_ratio": float(area.min() / area.mean()),
+        "manifold": bool(_is_manifold(faces, n)),
+        "components": int(len(np.unique(labels[faces.ravel()]))),
+        "boundary_edges": int(np.sum(counts == 1)),
+        "oriented": bool(is_consistently_oriented(faces)),
+    }
+
+
 # --------------------------------------------------------------------------- input
 
 
 def _working_mesh(mesh: Mesh, clean: bool | None):
-    """Used, non-degenerate part of the input, cleaned or not, largest component."""
+    """The used, non-degenerate part of the input, cleaned or not, largest component."""
     area = face_areas(mesh.vertices, mesh.faces)
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise MeshError(f"{mesh.name}: the surface has zero area (all faces degenerate); nothing to resample.")
@@ -236,65 +271,82 @@ def _working_mesh(mesh: Mesh, clean: bool | None):
     do_clean = closed if clean is None else bool(clean)
     if do_clean:
         work, _ = clean_mesh(work, fill_holes=True)
-    from .mesh import largest_component
+    f = work.faces
+    labels = _components(f, work.n_vertices)[f[:, 0]]
+    comps, counts = np.unique(labels, return_counts=True)
+    if len(comps) > 1:
+        work = submesh(work, labels == comps[np.argmax(counts)])
+    return work, do_clean, len(comps) - 1
 
-    work, dropped = largest_component(work)
-    return work, do_clean, dropped
+
+def _subdivide(v, f):
+    """One 1-to-4 midpoint subdivision (the surface does not move).
+
+    Written here because ``igl.upsample`` returns corrupt faces on meshes with
+    non-manifold edges, which user files can have.
+    """
+    n = len(v)
+    codes = _edge_codes(f, n)
+    uniq, inv = np.unique(codes, return_inverse=True)
+    mid = 0.5 * (v[uniq // n] + v[uniq % n])
+    m = (n + inv.ravel()).reshape(3, -1)  # midpoint of sides (0,1), (1,2), (2,0)
+    a, b, c = f[:, 0], f[:, 1], f[:, 2]
+    faces = np.concatenate([np.column_stack(t) for t in
+                            ((a, m[0], m[2]), (m[0], b, m[1]), (m[2], m[1], c), (m[0], m[1], m[2]))])
+    return np.concatenate([v, mid]), faces
 
 
 def _upsample(v, f, n_min):
-    """Linear (midpoint) subdivision until there are at least ``n_min`` vertices."""
-    import igl
-
+    """Midpoint subdivision until there are at least ``n_min`` vertices."""
     nsub = 0
     while len(v) < n_min:
-        v, f = igl.upsample(v, f, 1)  # midpoints only: the surface does not move
+        v, f = _subdivide(v, f)
         nsub += 1
-    return v, np.asarray(f, dtype=np.int64), nsub
+    return v, f, nsub
 
 
 # --------------------------------------------------------------------------- remeshers
+# Each takes the working mesh (v, f, its _Surface), a target count and a seed,
+# and returns vertices, faces (oriented like the input where possible) and info.
 
 
-def _acvd(v, f, n, seed):
-    """pyacvd clusters -> dual mesh with centroids on the surface, boundary snapped."""
+def _acvd(v, f, surf, n, seed):
+    """pyacvd clusters -> dual mesh, centroids projected on the surface, boundary snapped."""
     import warnings
 
     import pyacvd
     import pyvista as pv
 
-    v, f, nsub = _upsample(v, f, ACVD_OVERSAMPLING * n)
-    # pyacvd grows clusters in vertex order and is otherwise deterministic: the
-    # seed picks a (reproducible) vertex order.
-    perm = np.random.default_rng(seed).permutation(len(v))
+    vs, fs, nsub = _upsample(v, f, ACVD_OVERSAMPLING * n)
+    # pyacvd is deterministic but grows clusters in vertex order: the seed picks
+    # a reproducible vertex order (seed 0 included).
+    perm = np.random.default_rng(seed).permutation(len(vs))
     inv = np.argsort(perm)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        clus = pyacvd.Clustering(pv.PolyData.from_regular_faces(v[perm], inv[f]))
+        warnings.simplefilter("ignore")  # pyacvd uses a deprecated pyvista accessor
+        # deep copies: a shallow VTK cell array of a temporary reads freed memory
+        pts, tris = np.ascontiguousarray(vs[perm]), np.ascontiguousarray(inv[fs])
+        clus = pyacvd.Clustering(pv.PolyData.from_regular_faces(pts, tris, deep=True))
         labels = np.asarray(clus.cluster(n), dtype=np.int64)[inv]
         area = np.asarray(clus.area, dtype=np.float64)[inv]
-    if labels.min() < 0:  # null clusters (pyacvd failed to assign): nearest assigned neighbour
+    if labels.min() < 0:  # unassigned points (rare): take the nearest assigned one's cluster
         ok = labels >= 0
-        _, j = cKDTree(v[ok]).query(v[~ok])
+        _, j = cKDTree(vs[ok]).query(vs[~ok])
         labels[~ok] = labels[ok][j]
     _, labels = np.unique(labels, return_inverse=True)
-    k = labels.max() + 1
+    k = int(labels.max()) + 1
     w = np.bincount(labels, weights=area, minlength=k)
-    cent = np.stack([np.bincount(labels, weights=area * v[:, i], minlength=k) for i in range(3)], 1) / w[:, None]
-    cent = _project(cent, v, f)
-    cent = _snap_to_boundary(cent, labels, area, v, f)
-    fc = labels[f]
+    cent = np.stack([np.bincount(labels, weights=area * vs[:, i], minlength=k) for i in range(3)], 1) / w[:, None]
+    cent = surf.closest(cent)[2]
+    cent = _snap_to_boundary(cent, labels, area, vs, fs)
+    fc = labels[fs]
     keep = (fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 2] != fc[:, 0])
     fc = fc[keep]  # cyclic order kept: faces inherit the input's orientation
     return cent, fc[_first_unique_faces(fc, k)], {"subdivisions": nsub}
 
 
-def _project(points, v, f):
-    return closest_points(points, v, f)[2]
-
-
 def _snap_to_boundary(cent, labels, area, v, f):
-    """Move clusters that touch the real boundary onto it (keeps an open outline)."""
+    """Move clusters that touch the real boundary onto it (keeps an open outline and its area)."""
     import igl
 
     be = _boundary_edges(f, len(v))
@@ -302,158 +354,158 @@ def _snap_to_boundary(cent, labels, area, v, f):
         return cent
     bv = np.unique(be)
     lab, w = labels[bv], area[bv]
-    k = len(cent)
-    wsum = np.bincount(lab, weights=w, minlength=k)
+    wsum = np.bincount(lab, weights=w, minlength=len(cent))
     hit = wsum > 0
-    target = np.stack([np.bincount(lab, weights=w * v[bv, i], minlength=k) for i in range(3)], 1)[hit]
-    target /= wsum[hit, None]
-    _, _, cp = igl.point_mesh_squared_distance(target, v, np.ascontiguousarray(be))
+    target = np.stack([np.bincount(lab, weights=w * v[bv, i], minlength=len(cent)) for i in range(3)], 1)[hit]
+    _, _, cp = igl.point_mesh_squared_distance(target / wsum[hit, None], v, np.ascontiguousarray(be))
     cent = cent.copy()
     cent[hit] = cp
     return cent
 
 
-def _isotropic(v, f, n, seed, iterations=4):
-    """pymeshlab isotropic remeshing, target edge length tuned to hit ``n``."""
+def _isotropic(v, f, surf, n, seed, rounds=4):
+    """pymeshlab isotropic explicit remeshing, target edge length tuned to hit ``n``."""
     import pymeshlab
 
-    area = surface_area(v, f)
-    length = np.sqrt(4 * area / (np.sqrt(3) * 2 * n))  # n vertices ~ 2n equilateral triangles
+    # n vertices make ~2n triangles: equilateral edge L with 2n * sqrt(3)/4 L^2 = area.
+    length = np.sqrt(2.0 * surface_area(v, f) / (np.sqrt(3.0) * n))
     best = None
-    for _ in range(iterations):
+    for _ in range(rounds):
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(v, f))
-        ms.meshing_isotropic_explicit_remeshing(iterations=10, targetlen=pymeshlab.PureValue(length))
+        ms.meshing_isotropic_explicit_remeshing(iterations=10, targetlen=pymeshlab.PureValue(float(length)))
         m = ms.current_mesh()
         rv, rf = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
         if best is None or abs(len(rv) - n) < abs(len(best[0]) - n):
             best = (rv, rf)
-        if abs(len(rv) - n) <= COUNT_TOLERANCE * n / 2:
+        if abs(len(rv) - n) <= 0.5 * COUNT_TOLERANCE * n:
             break
         length *= np.sqrt(len(rv) / n)
     return best[0], best[1], {"subdivisions": 0}
 
 
-def _quadric(v, f, n, seed):
-    """fast-simplification quadric decimation (subdivides first when too small)."""
+def _quadric(v, f, surf, n, seed):
+    """fast-simplification quadric decimation (after subdivision when the input is too small)."""
     import fast_simplification
 
-    v, f, nsub = _upsample(v, f, 1.2 * n)
-    nb = len(_boundary_edges(f, len(v)))
-    target = max(4, 2 * n - nb - 2)  # Euler: faces ~ 2V - boundary - 2 for a disc / sphere
-    rv, rf = fast_simplification.simplify(v, f.astype(np.int32), target_count=int(target))
+    vs, fs, nsub = _upsample(v, f, 1.2 * n)
+    nb = len(_boundary_edges(fs, len(vs)))
+    target = max(4, 2 * n - nb - 2)  # Euler: faces ~ 2 V - boundary edges - 2 for a disc or sphere
+    rv, rf = fast_simplification.simplify(vs, fs.astype(np.int32), target_count=int(target))
     return np.asarray(rv, np.float64), np.asarray(rf, np.int64), {"subdivisions": nsub}
+
+
+REMESHERS = {"acvd": _acvd, "isotropic": _isotropic, "quadric": _quadric}
 
 
 # --------------------------------------------------------------------------- repair
 
 
 def _drop_bad_faces(P, F, min_area):
-    """Remove invalid/duplicate faces, faces on non-manifold edges and vertices, and degenerate ones."""
+    """Remove repeated, degenerate, non-manifold-edge and non-manifold-vertex faces."""
     import igl
 
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
     F = F[_first_unique_faces(F, len(P))]
     F = F[face_areas(P, F) > min_area]
-    _, inv, cnt = np.unique(_edge_codes(F, len(P)), return_inverse=True, return_counts=True)
-    bad_edge = (cnt[inv.ravel()] > 2).reshape(3, -1).any(axis=0)
-    F = F[~bad_edge]
     if len(F) == 0:
         return F
-    vm = igl.is_vertex_manifold(F)
-    used = np.zeros(len(vm), bool)
-    used[F.ravel()] = True
-    bad_v = ~vm & used
+    _, inv, cnt = np.unique(_edge_codes(F, len(P)), return_inverse=True, return_counts=True)
+    F = F[~(cnt[inv.ravel()] > 2).reshape(3, -1).any(axis=0)]
+    if len(F) == 0:
+        return F
+    bad_v = ~igl.is_vertex_manifold(F)
+    bad_v[np.setdiff1d(np.arange(len(bad_v)), F.ravel())] = False  # unused vertices are not a problem
     return F[~bad_v[F].any(axis=1)]
 
 
 def _largest(F, n):
-    labels = _components(F, n)
-    fl = labels[F[:, 0]]
-    comps, counts = np.unique(fl, return_counts=True)
-    return F[fl == comps[np.argmax(counts)]]
+    labels = _components(F, n)[F[:, 0]]
+    comps, counts = np.unique(labels, return_counts=True)
+    return F[labels == comps[np.argmax(counts)]]
 
 
-def _orient(P, F, v, f):
-    """Consistent orientation (BFS), globally agreeing with the working mesh's normals."""
+def _orient(F):
+    """Consistent orientation (BFS), keeping the majority of the remesher's own orientation."""
     import igl
 
-    F, _ = igl.bfs_orient(F)
-    F = np.asarray(F, np.int64)
-    fi, _, _ = closest_points(P[F].mean(axis=1), v, f)
-    nf = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-    ref = np.cross(v[f[fi, 1]] - v[f[fi, 0]], v[f[fi, 2]] - v[f[fi, 0]])
-    if np.einsum("ij,ij->", nf, ref) < 0:
-        F = F[:, ::-1].copy()
-    return F
+    G = np.asarray(igl.bfs_orient(F)[0], dtype=np.int64)
+    # a face is unchanged when G is a cyclic shift of F
+    same = np.zeros(len(F), bool)
+    for s in range(3):
+        same |= (np.roll(G, s, axis=1) == F).all(axis=1)
+    return G if same.mean() >= 0.5 else G[:, ::-1].copy()
 
 
-def _spurious_loops(P, F, v, f, tol):
-    """Boundary loops of (P, F) that are holes, not the working mesh's real boundary.
+def _holes(P, F, real_boundary: np.ndarray, tol: float):
+    """Boundary loops of (P, F) that are holes rather than the input's real boundary.
 
-    Returns a list of directed boundary half-edges ``(k, 2)`` per hole.
+    A loop is real when at least half of its vertices lie within ``tol`` of the
+    input's boundary (``real_boundary``: (e, 2, 3) segment end points).
+    Returns one array of directed boundary half-edges ``(k, 2)`` per hole.
     """
-    he = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    import igl
+
     n = len(P)
-    code = he[:, 0] * n + he[:, 1]
-    rev = he[:, 1] * n + he[:, 0]
+    he = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    code, rev = he[:, 0] * n + he[:, 1], he[:, 1] * n + he[:, 0]
     bhe = he[~np.isin(code, rev)]
     if len(bhe) == 0:
         return []
     adj = sp.coo_matrix((np.ones(len(bhe)), (bhe[:, 0], bhe[:, 1])), shape=(n, n))
-    _, lab = sp.csgraph.connected_components(adj, directed=False)
-    real_b = _boundary_edges(f, len(v))
-    if len(real_b):
-        import igl
+    lab = sp.csgraph.connected_components(adj, directed=False)[1][bhe[:, 0]]
+    on_real = np.zeros(n, bool)
+    if len(real_boundary):
+        seg_v = real_boundary.reshape(-1, 3)
+        seg = np.arange(len(seg_v)).reshape(-1, 2)
+        d2, _, _ = igl.point_mesh_squared_distance(P[np.unique(bhe)], seg_v, seg)
+        on_real[np.unique(bhe)] = d2 <= tol**2
+    loops = [bhe[lab == c] for c in np.unique(lab)]
+    # On an open surface a long loop far from the real boundary is a remesher
+    # failure, not a small hole: a fan would cover it with a wrong surface.
+    if len(real_boundary):
+        h = 4.0 * tol  # the median edge length
+        loops = [lp for lp in loops if len(lp) <= MAX_HOLE_EDGES
+                 and np.linalg.norm(P[lp[:, 0]] - P[lp[:, 1]], axis=1).sum() <= MAX_HOLE_EDGES * h]
+    return [lp for lp in loops if on_real[lp[:, 0]].mean() < 0.5]
 
-        d2, _, _ = igl.point_mesh_squared_distance(P, v, np.ascontiguousarray(real_b))
-        on_real = d2 <= tol**2
-    else:
-        on_real = np.zeros(n, bool)
-    holes = []
-    for c in np.unique(lab[bhe[:, 0]]):
-        loop = bhe[lab[bhe[:, 0]] == c]
-        if on_real[loop[:, 0]].mean() < 0.5:
-            holes.append(loop)
-    return holes
 
-
-def _fill(P, F, holes, v, f):
-    """Close each hole with a fan around its (projected) centroid."""
-    new_p, new_f = [P], [F]
-    n = len(P)
+def _fill(P, F, holes, surf):
+    """Close each hole with a fan around its centroid (projected on the surface)."""
+    new_p, new_f, n = [P], [F], len(P)
     for loop in holes:
-        if len(loop) == 3:
+        if len(loop) == 3 and len(np.unique(loop)) == 3:
             a, b = loop[0]
-            c = loop[loop[:, 0] == b][0, 1]
-            new_f.append(np.array([[b, a, c]]))
-            continue
-        centre = _project(P[np.unique(loop)].mean(axis=0, keepdims=True), v, f)
-        new_p.append(centre)
+            c = loop[loop[:, 0] == b, 1]
+            if len(c):
+                new_f.append(np.array([[b, a, c[0]]]))
+                continue
+        new_p.append(surf.closest(P[np.unique(loop)].mean(axis=0))[2])
         new_f.append(np.column_stack([loop[:, 1], loop[:, 0], np.full(len(loop), n)]))
         n += 1
     return np.concatenate(new_p), np.concatenate(new_f).astype(np.int64)
 
 
-def _repair(P, F, v, f, max_rounds=5):
-    """Manifold, one component, no degenerate face, oriented, spurious holes filled."""
+def _repair(P, F, v, f, surf, max_rounds=5):
+    """Manifold, one component, no degenerate face, oriented, holes filled, real boundary kept."""
+    if len(F) == 0:
+        return P, F, 0
     e, _ = _unique_edges(F, len(P))
-    el = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1) if len(e) else np.array([1.0])
-    tol = 0.25 * float(np.median(el))
+    tol = 0.25 * float(np.median(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1)))
+    real = v[_boundary_edges(f, len(v))]
     filled = 0
     for _ in range(max_rounds):
-        mean_area = face_areas(P, F).mean() if len(F) else 0.0
-        F = _drop_bad_faces(P, F, DEGENERATE_AREA * mean_area)
+        F = _drop_bad_faces(P, F, DEGENERATE_AREA * face_areas(P, F).mean())
         if len(F) == 0:
             break
-        F = _orient(P, _largest(F, len(P)), v, f)
-        holes = _spurious_loops(P, F, v, f, tol)
-        if not holes and _is_manifold(F, len(P)):
+        F = _orient(_largest(F, len(P)))
+        holes = _holes(P, F, real, tol)
+        if not holes and _is_manifold(F, len(P)) and is_consistently_oriented(F):
             break
-        P, F = _fill(P, F, holes, v, f)
+        P, F = _fill(P, F, holes, surf)
         filled += len(holes)
     if len(F) == 0:
-        raise MeshError("resampling produced no valid faces; the surface is too small or degenerate for this N.")
+        return P, F, filled
     used = np.unique(F)
     remap = np.full(len(P), -1, np.int64)
     remap[used] = np.arange(len(used))
@@ -478,62 +530,77 @@ def resample(mesh: Mesh, n_vertices: int, clean: bool | None = None, seed: int =
         when the mesh is closed, so an open surface keeps its real boundary;
         ``True`` on an open mesh fills its holes.
     seed : int
-        Seed of the remesher's random choices (the result is reproducible).
+        Seed of the remesher's choices; the same seed gives the same result.
     method : {"acvd", "isotropic", "quadric"}
-        Remesher; see the module docstring.
+        Remesher; see the module docstring ("isotropic" needs pymeshlab,
+        "quadric" fast-simplification).
 
     Returns
     -------
     resampled : Mesh
-        Manifold, one component, consistently oriented, no degenerate face.
+        Manifold, one component, consistently oriented, no degenerate face;
+        the input's ``point_data`` interpolated onto it.
     provenance : Provenance
-        Links between the input's vertices (all of them) and the new mesh.
+        Links between every input vertex and the new mesh, both ways.
     report : dict
-        method, vertices, faces, vertex_error_pct, edge_cv, min_angle, time,
+        method, n_target, vertices, faces, vertex_error_pct, edge_cv,
+        min_angle, manifold, components, boundary_edges, oriented, time,
         cleaned, upsampled, subdivisions, holes_filled, components_dropped,
-        area_change_pct, closed.
+        area_change_pct, closed, seed, attempts.
     """
     t0 = time.perf_counter()
-    if method not in METHODS:
-        raise MeshError(f"unknown resampling method {method!r}; choose one of {', '.join(METHODS)}.")
+    if method not in REMESHERS:
+        raise MeshError(f"unknown resampling method {method!r}; choose one of {', '.join(REMESHERS)}.")
     n = int(n_vertices)
     if n < 4:
         raise MeshError(f"cannot resample to {n} vertices; ask for at least 4 (muMatch uses 2000).")
     mesh.validate()
     work, cleaned, dropped = _working_mesh(mesh, clean)
     v, f = work.vertices, work.faces
-    remesh = {"acvd": _acvd, "isotropic": _isotropic, "quadric": _quadric}[method]
-    P, F, info = remesh(v, f, n, seed)
-    if len(F) == 0:
-        raise MeshError(f"{mesh.name}: the {method} remesher produced no faces; the surface is degenerate or too small.")
-    P, F, filled = _repair(P, F, v, f)
-    if len(P) < 4:
-        raise MeshError(f"{mesh.name}: resampling left fewer than 4 vertices; the surface is degenerate.")
-    prov = _provenance(mesh, P, F)
-    pdata = {k: prov.to_resampled(np.asarray(x, dtype=np.float64)) for k, x in mesh.point_data.items()}
-    out = Mesh(P, F, pdata, mesh.name)
+    surf = _Surface(v, f)
+    request, best = n, None
+    for attempt in range(1, 4):
+        P, F, info = REMESHERS[method](v, f, surf, request, seed)
+        P, F, filled = _repair(P, F, v, f, surf) if len(F) else (P, F, 0)
+        if len(F) and (best is None or abs(len(P) - n) < abs(len(best[0]) - n)):
+            best = (P, F, filled, info)
+        if len(F) and abs(len(P) - n) <= COUNT_TOLERANCE * n:
+            break
+        request += n - len(P)  # clusters lost in repair: ask for as many more
+    if best is None or len(best[0]) < 4:
+        raise MeshError(f"{mesh.name}: resampling with {method} produced no valid surface; "
+                        "the mesh is degenerate or too small.")
+    P, F, filled, info = best
     q = mesh_quality(P, F)
+    if not (q["manifold"] and q["oriented"] and q["components"] == 1 and q["min_area_ratio"] > 0.1 * DEGENERATE_AREA):
+        raise MeshError(f"{mesh.name}: resampling with {method} could not produce a manifold, oriented, "
+                        "single-component mesh without degenerate faces; try clean=True, another vertex "
+                        "count, or method 'acvd'.")
+    same = work.n_faces == mesh.n_faces and np.array_equal(work.faces, mesh.faces)  # nothing was removed
+    prov = _provenance(mesh, P, F, surf if same else None)
+    pdata = {k: prov.to_resampled(np.asarray(x, dtype=np.float64)) for k, x in mesh.point_data.items()}
     report = {
         "method": method, "n_target": n, **q,
         "vertex_error_pct": 100.0 * (q["vertices"] - n) / n,
         "time": time.perf_counter() - t0,
-        "cleaned": bool(cleaned), "upsampled": work.n_vertices < n, "subdivisions": int(info["subdivisions"]),
+        "cleaned": bool(cleaned), "upsampled": bool(work.n_vertices < n), "subdivisions": int(info["subdivisions"]),
         "holes_filled": int(filled), "components_dropped": int(dropped),
         "area_change_pct": 100.0 * (surface_area(P, F) / surface_area(v, f) - 1.0),
-        "closed": q["boundary_edges"] == 0, "seed": int(seed),
+        "closed": q["boundary_edges"] == 0, "seed": int(seed), "attempts": attempt,
     }
-    return out, prov, report
+    return Mesh(P, F, pdata, mesh.name), prov, report
 
 
-def _provenance(mesh: Mesh, P, F) -> Provenance:
-    vin, fin = mesh.vertices, mesh.faces
-    ifc, ibary, _ = closest_points(P, vin, fin)
+def _provenance(mesh: Mesh, P, F, surf_in=None) -> Provenance:
+    """Closest points both ways between the input (file numbering) and the resampled mesh."""
+    surf_in = surf_in or _Surface(mesh.vertices, mesh.faces)
+    ifc, ibary, _ = surf_in.closest(P)
     used = np.flatnonzero(~mesh.unused_vertices)
-    _, j = cKDTree(vin[used]).query(P)
-    rfc, rbary, _ = closest_points(vin, P, F)
-    _, rj = cKDTree(P).query(vin)
+    _, j = cKDTree(mesh.vertices[used]).query(P)
+    rfc, rbary, _ = _Surface(P, F).closest(mesh.vertices)
+    _, rj = cKDTree(P).query(mesh.vertices)
     return Provenance(
         input_face=ifc.astype(np.int64), input_bary=ibary, input_vertex=used[j].astype(np.int64),
         resampled_face=rfc.astype(np.int64), resampled_bary=rbary, resampled_vertex=rj.astype(np.int64),
-        input_triangles=fin.copy(), resampled_triangles=F.copy(),
+        input_triangles=mesh.faces.copy(), resampled_triangles=F.copy(),
     )

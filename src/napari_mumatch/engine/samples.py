@@ -22,6 +22,7 @@ from scipy.spatial import Delaunay
 from scipy.spatial.transform import Rotation
 from scipy.special import ellipeinc, ellipkinc
 
+from .errors import VolumeError
 from .mesh import Mesh
 
 __all__ = [
@@ -145,15 +146,16 @@ def _grid(shape, spacing, origin=(0.0, 0.0, 0.0)):
     return [(o + np.arange(n)) * s for n, s, o in zip(shape, spacing, origin)]
 
 
-def _paint(labels, spacing, centre, radius, field, label):
-    """Set ``label`` where ``field(points_in_world) < 0`` inside the box around a sphere.
+def _paint(labels, spacing, centre, half, field, label):
+    """Set ``label`` where ``field(points - centre) < 0`` in a box around ``centre``.
 
-    Only the voxels within ``radius`` of ``centre`` (physical) are evaluated, so
-    a volume with many objects costs about the sum of the objects' boxes.
+    Only the voxels within ``half`` (physical half-widths, per axis or one
+    number) of ``centre`` are evaluated, so a volume with many objects costs
+    about the sum of the objects' boxes.
     """
     spacing = np.asarray(spacing, dtype=np.float64)
-    lo = np.maximum(np.floor((centre - radius) / spacing).astype(int), 0)
-    hi = np.minimum(np.ceil((centre + radius) / spacing).astype(int) + 1, labels.shape)
+    lo = np.maximum(np.floor((centre - half) / spacing).astype(int), 0)
+    hi = np.minimum(np.ceil((centre + half) / spacing).astype(int) + 1, labels.shape)
     if np.any(hi <= lo):
         return
     z, y, x = np.meshgrid(*[np.arange(a, b) * s for a, b, s in zip(lo, hi, spacing)], indexing="ij")
@@ -186,7 +188,7 @@ def _place_on_grid(n, shape, spacing, radius, rng):
     dims = np.array(best[1])
     cell = extent / dims
     if np.any(cell < 2 * radius):
-        raise ValueError(
+        raise VolumeError(
             f"{n} objects of radius {radius:.1f} do not fit in a {tuple(shape)} volume with spacing "
             f"{tuple(spacing)}; use fewer objects or a larger shape."
         )
@@ -279,8 +281,9 @@ def limb_bud_volume(n_objects: int = 8, shape=(48, 192, 192), spacing=(2.0, 0.5,
     its proximal-distal, width and thickness axes) with a broader, flatter
     distal paddle, with a few percent of random size variation, placed at a
     random position and orientation without overlaps. Group "B" buds carry
-    a Gaussian bump on the dorsal (+w) side of the paddle, of height 2.5 and
-    radius 2.5 (physical units), at a fixed place in the bud's own frame.
+    a Gaussian bump on the dorsal (+w) side of the paddle, of height 3 and
+    radius 3 (physical units; it moves the surface out by about 2.4), at a
+    fixed place in the bud's own frame.
 
     Returns
     -------
@@ -296,12 +299,13 @@ def limb_bud_volume(n_objects: int = 8, shape=(48, 192, 192), spacing=(2.0, 0.5,
     n = int(n_objects)
     groups = np.array(["A", "B"] * ((n + 1) // 2))[:n]
     groups = groups[rng.permutation(n)]
-    radius = 22.0  # bounds body + paddle + bump for the size jitter below
+    radius = 19.0  # bounds body + paddle + bump (|q| <= 17.8) for the size jitter below
+    half = np.array([18.5, 12.5, 7.0])  # object-frame box holding the bud (u, v, w)
     centres = _place_on_grid(n, shape, spacing, radius, rng)
     labels = np.zeros(tuple(shape), dtype=np.uint8 if n < 256 else np.uint16)
     info = {}
     for i in range(n):
-        s = rng.uniform(0.95, 1.05, size=3)
+        s = rng.uniform(0.96, 1.04, size=3)
         params = {
             "body_axes": (13.0 * s[0], 9.0 * s[1], 5.5 * s[2]),
             "paddle_axes": (5.5 * s[0], 11.0 * s[1], 3.5 * s[2]),
@@ -310,11 +314,11 @@ def limb_bud_volume(n_objects: int = 8, shape=(48, 192, 192), spacing=(2.0, 0.5,
         bump = None
         if groups[i] == "B":
             # On the dorsal surface of the paddle, off-centre towards +v.
-            bump = {"centre": (11.0 * s[0], 3.0 * s[1], 3.3 * s[2]), "radius": 2.5, "height": 2.5}
+            bump = {"centre": (11.0 * s[0], 3.0 * s[1], 3.3 * s[2]), "radius": 3.0, "height": 3.0}
         params["bump"] = bump
         rot = _random_rotation(rng)
         field = _limb_bud_field(params)
-        _paint(labels, spacing, centres[i], radius, lambda p, R=rot, f=field: f(p @ R), i + 1)
+        _paint(labels, spacing, centres[i], np.minimum(np.abs(rot) @ half, radius), lambda p, R=rot, f=field: f(p @ R), i + 1)
         if bump is not None:
             bump = dict(bump, centre_world=tuple(rot @ np.asarray(bump["centre"]) + centres[i]))
         info[i + 1] = {"group": str(groups[i]), "rotation": rot, "centre": tuple(centres[i]),
@@ -358,6 +362,9 @@ def cell_volume(n_cells: int = 12, shape=(48, 160, 160), spacing=(1.0, 0.5, 0.5)
             g = np.cos(freq * (u @ dirs.T) + phase).sum(1) / 3.0
             return r - (1.0 + noise * g)
 
-        _paint(labels, spacing, centres[i], bound, field, i + 1)
+        # |g| <= 1, so the cell lies inside its ellipsoid scaled by (1 + noise).
+        # Axis-aligned half-widths of the rotated ellipsoid: sqrt(sum_j (R_ij a_j)^2).
+        half = np.sqrt(((rot * (axes * (1.0 + noise))) ** 2).sum(1)) + max(spacing)
+        _paint(labels, spacing, centres[i], half, field, i + 1)
         info[i + 1] = {"rotation": rot, "centre": tuple(centres[i]), "semi_axes": tuple(axes)}
     return labels, spacing, info

@@ -136,6 +136,11 @@ def _tiff_spacing(tif) -> tuple[float, float, float]:
     if tif.is_imagej and tif.imagej_metadata:
         sz = float(tif.imagej_metadata.get("spacing", 1.0) or 1.0)
     page = tif.pages[0]
+    unit = page.tags.get("ResolutionUnit")
+    if not tif.is_imagej and unit is not None and int(unit.value) in (2, 3):
+        # Inch/centimetre resolution without ImageJ metadata is a print DPI
+        # (often a default 72), not a voxel size.
+        return (sz, sy, sx)
     sy = _resolution_to_spacing(page.tags.get("YResolution"))
     sx = _resolution_to_spacing(page.tags.get("XResolution"))
     return (sz, sy, sx)

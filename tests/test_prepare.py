@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from napari_mumatch.engine.cache import Cache
+from napari_mumatch.engine.config import Config
+from napari_mumatch.engine.errors import MeshError
+from napari_mumatch.engine.mesh import Mesh
+from napari_mumatch.engine.prepare import PreparedMesh, prepare
+from napari_mumatch.engine.samples import ellipsoid_mesh, sphere_mesh
+
+
+@pytest.fixture
+def cfg(tmp_path):
+    return Config().replace("resample", n_vertices=400).replace("spectral", n_eigen=30).replace(
+        "descriptors", n_eigen=30, n_hks=8, n_wks=8)
+
+
+def test_prepare_sphere(cfg, tmp_path):
+    mesh = sphere_mesh(4)
+    p = prepare(mesh, cfg, cache=Cache(tmp_path))
+    assert abs(p.n_vertices - 400) <= 4
+    assert p.evecs.shape == (p.n_vertices, 30) and p.descriptors.shape == (p.n_vertices, 16)
+    assert p.area == pytest.approx(4 * np.pi, rel=0.02)
+    # sphere: lambda_1..3 = 2, mean geodesic distance pi/2
+    np.testing.assert_allclose(p.evals[1:4], 2.0, rtol=0.05)
+    assert p.mean_geodesic == pytest.approx(np.pi / 2, rel=0.03)
+    assert p.geodesics.dtype == np.float32 and p.geodesics.shape == (p.n_vertices,) * 2
+    # provenance covers every vertex of the input
+    assert p.provenance.n_input == mesh.n_vertices
+    assert set(p.timings) == {"resample", "laplacian", "eigenpairs", "geodesics", "descriptors"}
+
+
+def test_cache_hit_gives_identical_arrays(cfg, tmp_path):
+    mesh = ellipsoid_mesh((1.0, 0.6, 0.4), subdivisions=4)
+    cache = Cache(tmp_path)
+    a = prepare(mesh, cfg, cache=cache)
+    b = prepare(Mesh(mesh.vertices.copy(), mesh.faces.copy(), name=mesh.name), cfg, cache=cache)
+    assert not a.from_cache and b.from_cache
+    for k, v in a.to_arrays().items():
+        np.testing.assert_array_equal(v, b.to_arrays()[k], err_msg=k)
+    # a parameter that changes the result changes the key
+    c = prepare(mesh, cfg.replace("descriptors", n_hks=4), cache=cache)
+    assert not c.from_cache and c.descriptors.shape[1] == 12
+
+
+def test_preparation_is_deterministic(cfg):
+    mesh = ellipsoid_mesh((1.0, 0.6, 0.4), subdivisions=4)
+    a = prepare(mesh, cfg, cache=Cache(enabled=False))
+    b = prepare(mesh, cfg, cache=Cache(enabled=False))
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.evecs, b.evecs)
+    np.testing.assert_array_equal(a.geodesics, b.geodesics)
+
+
+def test_sampled_geodesics_above_dense_limit(cfg):
+    mesh = sphere_mesh(4)
+    p = prepare(mesh, cfg.replace("geodesics", dense_max_vertices=100), cache=Cache(enabled=False))
+    assert p.geodesics is None
+    assert p.mean_geodesic == pytest.approx(np.pi / 2, rel=0.03)
+    back = PreparedMesh.from_arrays("x", p.to_arrays())
+    assert back.geodesics is None and back.mean_geodesic == p.mean_geodesic
+
+
+def test_bad_mesh_is_refused(cfg):
+    v = np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], float)
+    with pytest.raises(MeshError, match="NaN"):
+        prepare(Mesh(v, [[0, 1, 2]]), cfg, cache=Cache(enabled=False))
