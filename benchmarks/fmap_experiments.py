@@ -143,7 +143,7 @@ def match(s1, s2, args, sign):
     ops = (s1.orient(k, args.n_ops), s2.orient(k, args.n_ops)) if args.w_orient > 0 else None
     C = fm.fmap_least_squares(
         s1.desc, s2.desc, s1.evecs, s2.evecs, s1.mass, s2.mass, s1.evals, s2.evals, k,
-        w_lap=args.w_lap, w_orient=args.w_orient, orient_sign=sign, orient_ops=ops,
+        w_lap=args.w_lap, w_orient=args.w_orient, orient_sign=sign, orient_ops=ops, w_dcomm=args.w_dcomm,
     )
     t["eq5"] = time.perf_counter() - t0
     out["eq5"] = rf.pointmap_from_fmap(C, s1.evecs, s2.evecs)
@@ -260,6 +260,7 @@ def main():
     p.add_argument("--w-lap", type=float, default=1e-2)
     p.add_argument("--w-orient", type=float, default=0.0)
     p.add_argument("--n-ops", type=int, default=10)
+    p.add_argument("--w-dcomm", type=float, default=0.0)
     p.add_argument("--signs", default="1")
     p.add_argument("--reflect-margin", type=float, default=1.0)
     p.add_argument("--kernel", action="store_true")

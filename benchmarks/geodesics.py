@@ -87,7 +87,7 @@ def run_mesh(name, v, f, n_sources, sweep, rng):
     ig, _, ig_cpu = timed(igl_heat, v, f, src, geo.T_FACTOR * h2)
     ig_mean, ig_p99 = errors(ig, exact)
     row = {
-        "mesh": name, "n": n, "boundary": bool(geo._boundary_mask(f, n).any()),
+        "mesh": name, "n": n, "boundary": bool(len(boundary_edges(f))),
         "heat_wall_s": wall, "heat_cpu_s": cpu, "exact_cpu_s (extrap.)": exact_cpu * n / len(src),
         "heat_mean_%": 100 * mean, "heat_p99_%": 100 * p99,
         "igl_heat_cpu_s (extrap.)": ig_cpu * n / len(src), "igl_mean_%": 100 * ig_mean, "igl_p99_%": 100 * ig_p99,
@@ -137,8 +137,17 @@ def main():
         row, variants = run_mesh(path.stem, v, f, args.sources, args.sweep, rng)
         rows.append(row)
         sweeps.append(variants)
-        print(table([row], floatfmt="{:.3f}"), flush=True)
-    print("\nall meshes:\n" + table(rows, floatfmt="{:.3f}"))
+        print(f"done {path.stem}: n={row['n']}, heat {row['heat_cpu_s']:.2f} s CPU, "
+              f"mean error {row['heat_mean_%']:.2f} %", flush=True)
+    print("\n" + table(rows, floatfmt="{:.3f}"))
+    teeth_rows = [r for r in rows if r["boundary"]]
+    if teeth_rows:
+        avg = {k: float(np.mean([r[k] for r in teeth_rows]))
+               for k in rows[0] if isinstance(rows[0][k], float)}
+        print(f"\nTEETH average over {len(teeth_rows)} meshes: heat {avg['heat_cpu_s']:.3f} s CPU "
+              f"({avg['heat_wall_s']:.3f} s wall), mean error {avg['heat_mean_%']:.2f} %, p99 {avg['heat_p99_%']:.2f} %; "
+              f"libigl heat {avg['igl_heat_cpu_s (extrap.)']:.3f} s CPU, {avg['igl_mean_%']:.2f} %, "
+              f"p99 {avg['igl_p99_%']:.2f} %; exact {avg['exact_cpu_s (extrap.)']:.0f} s CPU")
     if args.sweep:
         for label, pick in (("TEETH (open)", [r["boundary"] for r in rows]),
                             ("FAUST (closed)", [not r["boundary"] for r in rows])):

@@ -1,7 +1,7 @@
 """Resampling benchmark: ACVD (default) against isotropic remeshing and quadric decimation.
 
 Every mesh is resampled to N vertices by each method of ``engine.resample`` and
-the output is measured: wall time of the whole ``resample`` call (working mesh,
+the output is measured: wall and CPU time of the whole ``resample`` call (working mesh,
 remeshing, repair, provenance), vertex count error, manifoldness, number of
 components, edge-length coefficient of variation (target <= 0.25), smallest
 angle, area change, and whether an open input kept a boundary. Meshes: the 37
@@ -54,14 +54,14 @@ def load(path: Path) -> Mesh:
 
 
 def run(mesh, n, method) -> dict:
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     try:
         m, prov, rep = resample(mesh, n, method=method)
     except MumatchError as e:
         return {"ok": False, "error": str(e)[:60], "time": time.perf_counter() - t}
     except Exception as e:  # a remesher crash is a robustness failure to report, not to hide
         return {"ok": False, "error": f"{type(e).__name__}: {str(e)[:50]}", "time": time.perf_counter() - t}
-    rep = dict(rep, time=time.perf_counter() - t, ok=True)
+    rep = dict(rep, time=time.perf_counter() - t, cpu=time.process_time() - c, ok=True)
     rep["open_kept"] = rep["boundary_edges"] > 0 if not rep["cleaned"] else True
     return rep
 
@@ -78,6 +78,7 @@ def summarise(rows: list[dict]) -> list[dict]:
             summ.update(
                 time_median=float(np.median([r["time"] for r in ok])),
                 time_max=float(np.max([r["time"] for r in ok])),
+                cpu_median=float(np.median([r["cpu"] for r in ok])),
                 count_err_max_pct=float(np.max([abs(r["vertex_error_pct"]) for r in ok])),
                 within_1pct=f"{sum(abs(r['vertex_error_pct']) <= 1 for r in ok)}/{len(ok)}",
                 manifold_1comp=f"{len(good)}/{len(ok)}",
@@ -119,7 +120,7 @@ def main():
                 r = run(mesh, args.n, meth)
                 rows.append({"set": set_name, "mesh": p.stem[:18], "n_in": mesh.n_vertices, "method": meth, **r})
     if args.raw:
-        cols = ["set", "mesh", "n_in", "method", "ok", "time", "vertex_error_pct", "manifold", "components",
+        cols = ["set", "mesh", "n_in", "method", "ok", "time", "cpu", "vertex_error_pct", "manifold", "components",
                 "edge_cv", "min_angle", "area_change_pct", "boundary_edges", "holes_filled", "error"]
         print(table(rows, cols, "{:.3f}") + "\n")
     print(table(summarise(rows), floatfmt="{:.3f}"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import igl
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from napari_mumatch.engine import geodesics as geo
 from napari_mumatch.engine.errors import MeshError, MumatchError
@@ -95,6 +96,14 @@ def test_heat_sources_chunks_and_dtype():
     np.testing.assert_allclose((unsym + unsym.T) / 2, full, atol=1e-12)
 
 
+def test_blockwise_symmetrize():
+    a = np.random.default_rng(2).random((37, 37)).astype(np.float32)
+    want = (a + a.T) / 2
+    np.fill_diagonal(want, 0)
+    geo._symmetrize(a, block=8)
+    np.testing.assert_array_equal(a, want)
+
+
 def test_heat_scales_with_the_mesh():
     v, f = icosphere(2)
     np.testing.assert_allclose(heat_geodesics(v * 3.0, f, dtype=np.float64),
@@ -128,6 +137,15 @@ def test_intrinsic_helps_on_a_skinny_mesh():
     plain = relative_errors(heat_geodesics(w, f, intrinsic=False), exact, 0.1).mean()
     intr = relative_errors(heat_geodesics(w, f, intrinsic=True), exact, 0.1).mean()
     assert intr < plain
+
+
+def test_zero_area_triangles_stay_finite():
+    # A vertex collapsed onto its neighbour: the intrinsic Delaunay step is skipped.
+    v, f = square_grid(11)
+    v[60] = v[61]
+    for intrinsic in (True, False):
+        d = heat_geodesics(v, f, intrinsic=intrinsic)
+        assert np.isfinite(d).all() and d.max() == pytest.approx(np.sqrt(2), rel=0.05)
 
 
 def test_stiffness_is_cotangent_laplacian():
@@ -177,8 +195,6 @@ def test_mean_geodesic_distance_formula():
     m = rng.random(6) + 0.1
     brute = sum(m[i] * m[j] * g[i, j] for i in range(6) for j in range(6)) / m.sum() ** 2
     assert mean_geodesic_distance(g, m) == pytest.approx(brute, rel=1e-12)
-    import scipy.sparse as sp
-
     assert mean_geodesic_distance(g, sp.diags(m)) == pytest.approx(brute, rel=1e-12)
     with pytest.raises(MumatchError):
         mean_geodesic_distance(g, m[:5])

@@ -8,7 +8,7 @@ import pytest
 from napari_mumatch.engine import samples
 from napari_mumatch.engine.errors import CancelledError, VolumeError
 from napari_mumatch.engine.grooming import TABLE_COLUMNS, groom_label, groom_labels, objects_table
-from napari_mumatch.engine.mesh import connected_components, enclosed_volume, is_edge_manifold
+from napari_mumatch.engine.mesh import connected_components, enclosed_volume, face_areas, is_edge_manifold
 from napari_mumatch.engine.repair import is_closed
 from napari_mumatch.engine.volumes import read_volume, write_volume_tiff
 
@@ -64,6 +64,7 @@ def test_meshes_are_closed_outward_and_one_component():
         m = o.mesh
         assert o.status == "ok" and m.name == f"label{o.label}"
         assert is_closed(m) and is_edge_manifold(m.faces)
+        assert face_areas(m.vertices, m.faces).min() > 0
         assert len(np.unique(connected_components(m.n_vertices, m.faces))) == 1
         assert enclosed_volume(m.vertices, m.faces) > 0
         # Outward: face normals point away from the centroid on average.
@@ -218,3 +219,17 @@ def test_print_dpi_is_not_a_voxel_size(tmp_path):
     tifffile.imwrite(tmp_path / "ome.ome.tif", a, ome=True,
                      metadata={"axes": "ZYX", "PhysicalSizeZ": 1.5, "PhysicalSizeY": 0.3, "PhysicalSizeX": 0.3})
     assert read_volume(tmp_path / "ome.ome.tif")[1] == pytest.approx((1.5, 0.3, 0.3))
+
+
+def test_validity_check_that_decides_whether_pymeshfix_runs():
+    from napari_mumatch.engine.grooming import _is_valid_closed
+    from napari_mumatch.engine.mesh import Mesh
+
+    m = samples.sphere_mesh(2)
+    assert _is_valid_closed(m)
+    flipped = m.faces.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not _is_valid_closed(Mesh(m.vertices, flipped))  # inconsistent orientation
+    assert not _is_valid_closed(Mesh(m.vertices, m.faces[1:]))  # a hole
+    assert not _is_valid_closed(Mesh(m.vertices, np.r_[m.faces, m.faces[:1]]))  # non-manifold edge
+    assert not _is_valid_closed(samples.disc_mesh())  # open

@@ -100,3 +100,15 @@ def test_unwritable_format(tmp_path, mesh):
 def test_shared_meshes_read_with_their_numbering(rel, n):
     m = read_mesh(SHARED / rel)
     assert m.n_vertices == n
+
+
+def test_ply_with_vertex_index_face_property(tmp_path):
+    # meshio refuses this (valid) variant, written by LimeSeg and others
+    header = ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+              "property float nx\nproperty float ny\nproperty float nz\n"
+              "element face 2\nproperty list int int vertex_index\nend_header\n")
+    body = "0 0 0 0 0 1\n1 0 0 0 0 1\n1 1 0 0 0 1\n0 1 0 0 0 1\n3 0 1 2\n3 0 2 3\n"
+    (tmp_path / "v.ply").write_text(header + body)
+    m = read_mesh(tmp_path / "v.ply")
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_allclose(m.vertices[2], [1, 1, 0])

@@ -134,6 +134,7 @@ def fmap_least_squares(
     w_orient=0.0,
     orient_sign=1,
     orient_ops=None,
+    w_dcomm=0.0,
     normalize=True,
 ):
     """Functional map from descriptors (paper eq. 5), optionally orientation-aware.
@@ -162,6 +163,10 @@ def fmap_least_squares(
     orient_ops : tuple of two (d', k, k) arrays, optional
         Orientation operators from :func:`orientation_operators`; needed when
         ``w_orient > 0``.
+    w_dcomm : float
+        Weight of descriptor commutativity ``sum_f ||C D1_f - D2_f C||^2`` with the
+        multiplication operators of :func:`multiplication_operators` (pyFM's
+        ``w_dcomm``; not in the paper, 0 by default).
     normalize : bool
         Normalise descriptors to unit ``L2(M)`` norm first.
 
@@ -178,25 +183,39 @@ def fmap_least_squares(
     b = project(desc2, evecs2, mass2, k)
     scale = w_desc / max(np.sum(a * a), 1e-300)
     pen = w_lap * _laplacian_penalty(evals1, evals2, k)
-    if w_orient == 0:
+    if w_orient == 0 and w_dcomm == 0:
         aat, bat = scale * (a @ a.T), scale * (b @ a.T)
         return np.stack([np.linalg.solve(aat + np.diag(pen[i]), bat[i]) for i in range(k)])
-    if orient_ops is None:
+    if w_orient > 0 and orient_ops is None:
         raise MumatchError("Orientation term requested without orientation operators; pass orient_ops.")
-    return _solve_full(a, b, scale, pen, w_orient, orient_ops, orient_sign)
+    terms = []
+    if w_orient > 0:
+        terms.append((w_orient, orient_ops[0], orient_sign * np.asarray(orient_ops[1])))
+    if w_dcomm > 0:
+        terms.append((w_dcomm, multiplication_operators(desc1, evecs1, mass1, k),
+                      multiplication_operators(desc2, evecs2, mass2, k)))
+    return _solve_full(a, b, scale, pen, terms)
 
 
-def _solve_full(a, b, scale, pen, w_orient, orient_ops, sign):
-    """Normal equations in ``vec(C)`` (row-major) for the quadratic energy with operators."""
+def multiplication_operators(desc, evecs, mass, k, n_max=20):
+    """Spectral operators ``Phi^T M diag(f) Phi`` of (at most ``n_max``, evenly picked) descriptors."""
+    pick = np.unique(np.linspace(0, desc.shape[1] - 1, min(n_max, desc.shape[1])).astype(int))
+    phi = evecs[:, :k]
+    return np.stack([phi.T @ ((mass * desc[:, j])[:, None] * phi) for j in pick])
+
+
+def _solve_full(a, b, scale, pen, terms):
+    """Normal equations in ``vec(C)`` (row-major) of the quadratic energy with
+    operator-commutativity terms ``(weight, ops1, ops2)``: ``w/n sum ||C X - Y C||^2``."""
     k = a.shape[0]
     eye = np.eye(k)
     # Row-major vec: vec(C X) = (I kron X^T) c and vec(Y C) = (Y kron I) c.
     hess = scale * np.kron(eye, a @ a.T) + np.diag(pen.ravel())
-    ops1, ops2 = orient_ops
-    n_ops = len(ops1)
-    for o1, o2 in zip(ops1, ops2):
-        lin = np.kron(eye, o1.T) - sign * np.kron(o2, eye)
-        hess += (w_orient / n_ops) * (lin.T @ lin)
+    for weight, ops1, ops2 in terms:
+        norm = sum(np.sum(o * o) for o in ops1)  # scale-free weights
+        for o1, o2 in zip(ops1, ops2):
+            lin = np.kron(eye, o1.T) - np.kron(o2, eye)
+            hess += (weight / max(norm, 1e-300)) * (lin.T @ lin)
     rhs = scale * (b @ a.T).ravel()
     return np.linalg.solve(hess, rhs).reshape(k, k)
 

@@ -115,6 +115,14 @@ def _corner_lengths(vertices, faces):
     )
 
 
+def _non_degenerate(lengths):
+    """True when every triangle has an area well above round-off (Heron's formula)."""
+    a, b, c = lengths.T
+    s = (a + b + c) / 2
+    area2 = s * (s - a) * (s - b) * (s - c)
+    return bool(np.all(area2 > 1e-12 * np.mean(lengths) ** 4))
+
+
 def _gradient_operator(faces, lengths, n):
     """Intrinsic per-face gradient of piecewise-linear functions.
 
@@ -197,10 +205,16 @@ def _factorize(a):
 def _operators(vertices, faces, intrinsic):
     """Faces, gradient, face areas and lumped mass (of the intrinsic mesh if asked)."""
     n = vertices.shape[0]
-    if intrinsic:
-        _, lengths, faces = igl.intrinsic_delaunay_cotmatrix(vertices, faces)
-    else:
-        lengths = _corner_lengths(vertices, faces)
+    lengths = _corner_lengths(vertices, faces)
+    if intrinsic and _non_degenerate(lengths):
+        # libigl's edge flipping fails (std::bad_alloc) on zero-area triangles: those
+        # meshes keep their own triangulation.
+        try:
+            _, ilengths, ifaces = igl.intrinsic_delaunay_cotmatrix(vertices, faces)
+        except (MemoryError, RuntimeError, ValueError):  # pragma: no cover - libigl failure
+            ilengths = None
+        if ilengths is not None and np.isfinite(ilengths).all():
+            lengths, faces = ilengths, np.asarray(ifaces, dtype=np.int64)
     grad, area = _gradient_operator(faces, lengths, n)
     mass = np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=n)
     return faces, grad, area, mass
@@ -264,6 +278,17 @@ class _HeatSolver:
         np.negative(phi, out=phi)
         np.maximum(phi, 0.0, out=phi)
         return phi
+
+
+def _symmetrize(a, block=1024):
+    """``a = (a + a.T) / 2`` in place, block by block (no second n x n array); zero diagonal."""
+    n = a.shape[0]
+    for i in range(0, n, block):
+        for j in range(i, n, block):
+            mean = (a[i : i + block, j : j + block] + a[j : j + block, i : i + block].T) / 2
+            a[i : i + block, j : j + block] = mean
+            a[j : j + block, i : i + block] = mean.T
+    np.fill_diagonal(a, 0.0)
 
 
 def _default_chunk(n):
@@ -349,9 +374,7 @@ def heat_geodesics(
         block = src[start : start + chunk]
         out[start : start + block.size] = solver.distances(block).T
     if all_pairs:
-        out += out.T.copy()
-        out *= 0.5
-        np.fill_diagonal(out, 0.0)
+        _symmetrize(out)
     return out
 
 

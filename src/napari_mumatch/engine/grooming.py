@@ -299,12 +299,13 @@ def _is_valid_closed(mesh: Mesh) -> bool:
     """
     f, n = mesh.faces, np.int64(mesh.n_vertices)
     d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    directed = d[:, 0] * n + d[:, 1]
-    if len(np.unique(directed)) != len(directed):  # an edge used twice in one direction
+    # Key per directed edge: 2 * (undirected edge id) + (direction bit). Sorted,
+    # a valid mesh gives pairs (2e, 2e + 1): each edge once in each direction.
+    key = np.sort(2 * (d.min(axis=1) * n + d.max(axis=1)) + (d[:, 0] > d[:, 1]))
+    if len(key) % 2:
         return False
-    lo, hi = d.min(axis=1), d.max(axis=1)
-    _, counts = np.unique(lo * n + hi, return_counts=True)
-    if np.any(counts != 2):  # boundary or non-manifold edge
+    a, b = key[0::2], key[1::2]
+    if not (np.all(a % 2 == 0) and np.all(b == a + 1)):
         return False
     scale = float(np.ptp(mesh.vertices, axis=0).max()) or 1.0
     return bool(face_areas(mesh.vertices, f).min() > 1e-12 * scale * scale)
@@ -317,17 +318,28 @@ def _bbox_of(labels: np.ndarray, label: int):
     return tuple(slice(int(i.min()), int(i.max()) + 1) for i in idx)
 
 
-def _volume_preserving_level(field_: np.ndarray, n_inside: int) -> float:
-    """The iso-level that exactly ``n_inside`` voxels of ``field_`` exceed.
+def _volume_preserving_level(field_: np.ndarray, n_inside: int, min_gap: float = 1e-4) -> float:
+    """An iso-level that ``n_inside`` voxels of ``field_`` exceed (or very nearly).
 
     Gaussian blurring moves the 0.5 level of a convex mask inwards (by about
     sigma^2 times the curvature); contouring where the blurred field keeps the
-    mask's voxel count instead preserves the object's volume.
+    mask's voxel count instead preserves the object's volume. The level is the
+    midpoint between the n-th and (n+1)-th largest values; when those are
+    closer than ``min_gap`` (a level at or next to a voxel value puts
+    marching-cubes vertices on grid nodes, making zero-area triangles), the
+    nearest wider gap within a few ranks (0.05 % of the count) is used.
     """
     flat = field_.ravel()
-    k = flat.size - n_inside
+    k = flat.size - n_inside  # values at sorted positions >= k are "inside"
     if k <= 0:
         return 0.5
-    # Midway between the n-th largest value and the next one below it.
-    part = np.partition(flat, (k - 1, k))
-    return float(0.5 * (part[k - 1] + part[k]))
+    w = int(max(1, min(50, n_inside // 2000)))
+    lo, hi = max(k - 1 - w, 0), min(k + w, flat.size - 1)
+    part = np.partition(flat, (lo, hi))
+    window = np.sort(part[lo:hi + 1]).astype(np.float64)
+    gaps = np.diff(window)  # gaps[j] lies between ranks lo + j and lo + j + 1
+    ranks = lo + np.arange(len(gaps))
+    order = np.argsort(np.abs(ranks - (k - 1)), kind="stable")  # nearest to the exact count first
+    wide = order[gaps[order] >= min_gap]
+    j = int(wide[0]) if len(wide) else int(np.argmax(gaps))
+    return float(0.5 * (window[j] + window[j + 1]))

@@ -98,11 +98,28 @@ def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
 
 
-def edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges (sorted index pairs)."""
+def edge_codes(faces: np.ndarray, n: int | None = None) -> tuple[np.ndarray, int]:
+    """Undirected edge of each face side encoded as ``min * n + max`` (one int64 per side).
+
+    Faster than ``np.unique(axis=0)`` on index pairs, which sorts rows as void records.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    n = int(faces.max()) + 1 if n is None else int(n)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e.sort(axis=1)
-    return np.unique(e, axis=0)
+    return e[:, 0] * n + e[:, 1], n
+
+
+def unique_edges(faces: np.ndarray, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Unique undirected edges (sorted index pairs) and how many face sides use each."""
+    codes, n = edge_codes(faces, n)
+    uniq, counts = np.unique(codes, return_counts=True)
+    return np.column_stack([uniq // n, uniq % n]), counts
+
+
+def edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (sorted index pairs)."""
+    return unique_edges(faces)[0]
 
 
 def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -113,23 +130,18 @@ def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """Edges used by exactly one face."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e.sort(axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    return uniq[counts == 1]
+    e, counts = unique_edges(faces)
+    return e[counts == 1]
 
 
 def is_edge_manifold(faces: np.ndarray) -> bool:
     """True when no edge is shared by more than two faces."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e.sort(axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    return bool(counts.max() <= 2)
+    return bool(unique_edges(faces)[1].max() <= 2)
 
 
 def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """Component label per vertex (vertices in no face get their own label)."""
-    e = edges(faces)
+    e = unique_edges(faces, n_vertices)[0]
     adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
     _, labels = sp.csgraph.connected_components(adj, directed=False)
     return labels

@@ -44,6 +44,7 @@ def _triangulate(polys) -> np.ndarray:
 def _read_vtk(path: Path):
     import pyvista as pv
 
+    pv.vtk.vtkObject.GlobalWarningDisplayOff()  # our own one-line errors replace VTK's log
     data = pv.read(str(path))
     if not isinstance(data, pv.PolyData):
         data = data.extract_surface(algorithm=None) if hasattr(data, "extract_surface") else data
@@ -93,7 +94,17 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
         if suffix in (".vtk", ".vtp"):
             points, faces, pdata = _read_vtk(path)
         else:
-            points, faces, pdata = _read_meshio(path)
+            try:
+                points, faces, pdata = _read_meshio(path)
+            except (Exception, SystemExit):
+                if suffix != ".ply":
+                    raise
+                # meshio rejects some valid PLY files (a face list named 'vertex_index'
+                # next to normals); VTK's reader takes them, in the file's vertex order.
+                points, faces, pdata = _read_vtk(path)
+                if len(points) == 0:
+                    raise MeshError(f"{path}: cannot read it as a PLY file (bad header or data); "
+                                    "check the file is a complete PLY mesh.") from None
     except MeshError:
         raise
     except (Exception, SystemExit) as exc:  # library errors vary (meshio even calls sys.exit): one line

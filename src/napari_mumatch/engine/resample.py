@@ -17,20 +17,23 @@ Methods (``python benchmarks/resample.py`` prints the comparison):
     provenance), (b) clusters on a real boundary are snapped to it (an open tooth
     keeps its outline and area), (c) faces inherit the input's orientation, and
     (d) it costs ~30 ms instead of ~800 ms (pyacvd ray-casts every centroid).
-    On the 37 TEETH molars (5000 -> 2000) it gives exactly N vertices, an edge
-    length CV of ~0.16, a minimum angle of ~20 deg, and runs in ~0.1 s.
+    On the 37 TEETH molars (~5000 -> 2000) it gives N vertices (within 0.05 %),
+    edge length CV 0.168 on average (max 0.176), smallest angle >= 11 deg, area
+    within 1.2 %, in ~0.13 s of CPU for the whole call (provenance included).
 ``"isotropic"``
-    MeshLab's isotropic explicit remeshing (pymeshlab, optional): very regular
-    edges (CV ~0.13), but the vertex count is only controlled through the target
-    edge length, so it is iterated, and it is ~10x slower.
+    MeshLab's isotropic explicit remeshing (pymeshlab, optional): the most
+    regular edges (CV 0.12-0.16), but the count is only steered through the
+    target edge length (iterated; within 0.8 %), angles next to open boundaries
+    go down to 2 deg, and it takes 5-10x longer (1.5-2 s per tooth).
 ``"quadric"``
     Quadric edge-collapse decimation (fast-simplification, optional): fast and
-    count-accurate, but it keeps the input's irregular sampling (CV ~0.3-0.4),
-    and it cannot upsample.
+    count-exact, but it keeps the input's irregular sampling (CV 0.34-0.72,
+    sliver faces) and failed the manifold/degenerate checks on 4 of 57 meshes.
 
 ACVD is the default: it is the only one that is exact in count, uniform, fast
-and robust on open and closed surfaces together, and it is what the muMatch
-authors used. Every method's output goes through the same repair (manifold,
+and robust on open and closed surfaces together, and equal-area cells are what
+the paper asks of the sampling ("triangular faces having a constant area",
+section 3.1). Every method's output goes through the same repair (manifold,
 one component, no degenerate face, consistent orientation, spurious holes
 filled, the real boundary kept) and the same provenance computation.
 """
@@ -45,7 +48,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .errors import MeshError
-from .mesh import Mesh, face_areas, submesh, surface_area
+from .mesh import Mesh, edge_codes as _codes, face_areas, submesh, surface_area, unique_edges
 from .repair import clean_mesh
 
 METHODS = ("acvd", "isotropic", "quadric")
@@ -58,25 +61,12 @@ COUNT_TOLERANCE = 0.01
 MAX_HOLE_EDGES = 24
 
 
-# --------------------------------------------------------------------------- fast edge helpers
-# mesh.py's helpers use np.unique(axis=0), which sorts rows as void records and
-# costs ~40 ms per call on 10k faces; these encode an edge as one int64 instead.
-
-
-def _edge_codes(faces: np.ndarray, n: int) -> np.ndarray:
-    """Undirected edge of each face side, as ``min * n + max`` (3m,)."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e.sort(axis=1)
-    return e[:, 0] * n + e[:, 1]
-
-
 def _unique_edges(faces, n):
-    codes, counts = np.unique(_edge_codes(faces, n), return_counts=True)
-    return np.column_stack([codes // n, codes % n]), counts
+    return unique_edges(faces, n)
 
 
 def _boundary_edges(faces, n):
-    e, counts = _unique_edges(faces, n)
+    e, counts = unique_edges(faces, n)
     return e[counts == 1]
 
 
@@ -286,7 +276,7 @@ def _subdivide(v, f):
     non-manifold edges, which user files can have.
     """
     n = len(v)
-    codes = _edge_codes(f, n)
+    codes = _codes(f, n)[0]
     uniq, inv = np.unique(codes, return_inverse=True)
     mid = 0.5 * (v[uniq // n] + v[uniq % n])
     m = (n + inv.ravel()).reshape(3, -1)  # midpoint of sides (0,1), (1,2), (2,0)
@@ -324,13 +314,15 @@ def _acvd(v, f, surf, n, seed):
     inv = np.argsort(perm)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # pyacvd uses a deprecated pyvista accessor
-        # deep copies: a shallow VTK cell array of a temporary reads freed memory
+        # deep=True: VTK keeps its own copy rather than aliasing these temporaries
         pts, tris = np.ascontiguousarray(vs[perm]), np.ascontiguousarray(inv[fs])
         clus = pyacvd.Clustering(pv.PolyData.from_regular_faces(pts, tris, deep=True))
         labels = np.asarray(clus.cluster(n), dtype=np.int64)[inv]
         area = np.asarray(clus.area, dtype=np.float64)[inv]
     if labels.min() < 0:  # unassigned points (rare): take the nearest assigned one's cluster
         ok = labels >= 0
+        if not ok.any():
+            raise MeshError("ACVD clustering assigned no vertex; the surface is degenerate.")
         _, j = cKDTree(vs[ok]).query(vs[~ok])
         labels[~ok] = labels[ok][j]
     _, labels = np.unique(labels, return_inverse=True)
@@ -410,7 +402,7 @@ def _drop_bad_faces(P, F, min_area):
     F = F[face_areas(P, F) > min_area]
     if len(F) == 0:
         return F
-    _, inv, cnt = np.unique(_edge_codes(F, len(P)), return_inverse=True, return_counts=True)
+    _, inv, cnt = np.unique(_codes(F, len(P))[0], return_inverse=True, return_counts=True)
     F = F[~(cnt[inv.ravel()] > 2).reshape(3, -1).any(axis=0)]
     if len(F) == 0:
         return F
