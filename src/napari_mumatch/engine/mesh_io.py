@@ -44,7 +44,9 @@ def _triangulate(polys) -> np.ndarray:
 def _read_vtk(path: Path):
     import pyvista as pv
 
-    pv.vtk.vtkObject.GlobalWarningDisplayOff()  # our own one-line errors replace VTK's log
+    from vtkmodules.vtkCommonCore import vtkObject
+
+    vtkObject.GlobalWarningDisplayOff()  # our own one-line errors replace VTK's log
     data = pv.read(str(path))
     if not isinstance(data, pv.PolyData):
         data = data.extract_surface(algorithm=None) if hasattr(data, "extract_surface") else data
