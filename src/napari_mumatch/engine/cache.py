@@ -40,7 +40,7 @@ def content_key(arrays: dict[str, np.ndarray], params: dict) -> str:
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-        h.update(a.tobytes())
+        h.update(memoryview(a).cast("B") if a.ndim else a.tobytes())
     h.update(json.dumps(params, sort_keys=True, default=str).encode())
     return h.hexdigest()
 
@@ -50,7 +50,7 @@ def _checksum(arrays: dict[str, np.ndarray]) -> np.ndarray:
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-        h.update(a.tobytes())
+        h.update(memoryview(a).cast("B") if a.ndim else a.tobytes())  # no copy
     return np.frombuffer(h.digest(), dtype=np.uint8).copy()
 
 

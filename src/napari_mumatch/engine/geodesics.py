@@ -14,6 +14,8 @@ All functions work on plain arrays: ``vertices`` (n, 3) float and ``faces``
 
 from __future__ import annotations
 
+import contextlib
+
 import igl
 import numpy as np
 import scipy.sparse as sp
@@ -26,6 +28,10 @@ try:  # optional: a faster sparse Cholesky than scipy's SuperLU (see _factorize)
     import cholespy
 except ImportError:  # pragma: no cover - depends on the environment
     cholespy = None
+try:  # optional: SuperLU's small BLAS calls are 10x slower with threaded OpenBLAS on a busy machine
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - depends on the environment
+    threadpool_limits = None
 
 __all__ = [
     "heat_geodesics",
@@ -280,6 +286,13 @@ class _HeatSolver:
         return phi
 
 
+def _single_threaded_blas():
+    """Context limiting BLAS to one thread for the SuperLU solves (a no-op otherwise)."""
+    if _BACKEND == "scipy" and threadpool_limits is not None:
+        return threadpool_limits(limits=1, user_api="blas")
+    return contextlib.nullcontext()
+
+
 def _symmetrize(a, block=1024):
     """``a = (a + a.T) / 2`` in place, block by block (no second n x n array); zero diagonal."""
     n = a.shape[0]
@@ -370,9 +383,10 @@ def heat_geodesics(
     solver = _HeatSolver(v, f, float(t), boundary=boundary, intrinsic=intrinsic)
     chunk = _default_chunk(n) if chunk is None else max(1, int(chunk))
     out = np.empty((src.size, n), dtype=dtype)
-    for start in range(0, src.size, chunk):
-        block = src[start : start + chunk]
-        out[start : start + block.size] = solver.distances(block).T
+    with _single_threaded_blas():
+        for start in range(0, src.size, chunk):
+            block = src[start : start + chunk]
+            out[start : start + block.size] = solver.distances(block).T
     if all_pairs:
         _symmetrize(out)
     return out

@@ -141,8 +141,10 @@ def is_edge_manifold(faces: np.ndarray) -> bool:
 
 def connected_components(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     """Component label per vertex (vertices in no face get their own label)."""
-    e = unique_edges(faces, n_vertices)[0]
-    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    faces = np.asarray(faces, dtype=np.int64)
+    rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])  # duplicates are harmless here
+    adj = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
     _, labels = sp.csgraph.connected_components(adj, directed=False)
     return labels
 
