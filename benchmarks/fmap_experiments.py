@@ -149,7 +149,10 @@ def match(s1, s2, args, sign):
     out["eq5"] = rf.pointmap_from_fmap(C, s1.evecs, s2.evecs)
     if args.kernel:
         t0 = time.perf_counter()
-        C = fm.refine_fmap_kernels(C, s1.jmats(k), s2.jmats(k), normalize=not args.raw_j)
+        starts = fm.sign_flip_starts(C, args.n_flip) if args.n_flip else [C]
+        cands = [fm.refine_fmap_kernels(c, s1.jmats(k), s2.jmats(k), normalize=not args.raw_j, return_energy=True)
+                 for c in starts]
+        C = min(cands, key=lambda ce: ce[1])[0]
         t["eq11"] = time.perf_counter() - t0
         out["eq11"] = rf.pointmap_from_fmap(C, s1.evecs, s2.evecs)
     t0 = time.perf_counter()
@@ -232,6 +235,8 @@ def run(args):
                     flips.setdefault((sign, stage), []).append(esym < e)
             if sign == "chosen":
                 line += " ".join(f"{st}={res[(sign, st)][-1]:.2f}" for st in out)
+            else:
+                line += f"[{sign:+d}: {list(out)[-1]}={res[(sign, list(out)[-1])][-1]:.2f}] "
         times.append((tpair, hyp[signs[0]][1]))
         print(line, f"t={tpair:.2f}s", flush=True)
     print(f"\n{args.dataset}: {len(pairs)} pairs, N={args.n}, k={args.k}, k_max={args.k_max}, step={args.step}")
@@ -265,6 +270,7 @@ def main():
     p.add_argument("--reflect-margin", type=float, default=1.0)
     p.add_argument("--kernel", action="store_true")
     p.add_argument("--raw-j", action="store_true")
+    p.add_argument("--n-flip", type=int, default=0)
     p.add_argument("--pmf", action="store_true")
     p.add_argument("--pmf-iter", type=int, default=1)
     p.add_argument("--pmf-start", type=float, default=0.3)

@@ -34,7 +34,8 @@ class GroomConfig:
     smooth: float = param(1.0, "Gaussian smoothing of each binary mask before marching cubes, in voxels (0 = none).", (0.0, 20.0))
     margin: int = param(2, "Voxels of padding around each object's bounding box.", (1, 50))
     clean: bool = param(True, "Repair each surface with pymeshfix (manifold, watertight, one component).")
-    min_voxels: int = param(27, "Objects with fewer voxels are reported as too small and skipped.", (1, None))
+    min_vertices: int = param(100, "Surfaces with fewer marching-cubes vertices (or fewer than N/4) are reported as too small.",
+                              (4, None))
 
 
 @dataclass
@@ -62,7 +63,7 @@ class GeodesicConfig:
     """All-pairs geodesic distances."""
 
     method: str = param("heat", "heat (heat method, one factorization) or exact (libigl, slow).", choices=("heat", "exact"))
-    heat_t_factor: float = param(1.0, "Heat method time step, as a multiple of the squared mean edge length.", (0.01, 100.0))
+    heat_t_factor: float = param(0.5, "Heat method time step, as a multiple of the squared mean edge length (0.5: best on TEETH/FAUST).", (0.01, 100.0))
     dense_max_vertices: int = param(
         10000, "Compute the dense N x N float32 geodesic matrix only up to this N (N=2000: 16 MB; N=20000: 1.6 GB).",
         (0, 100000))

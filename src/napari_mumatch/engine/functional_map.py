@@ -297,7 +297,7 @@ def kernel_energy(c, j1, j2, weights):
     return energy, grad
 
 
-def refine_fmap_kernels(c0, jmats1, jmats2, normalize=True, maxiter=200, tol=1e-10):
+def refine_fmap_kernels(c0, jmats1, jmats2, normalize=True, maxiter=200, tol=1e-10, return_energy=False):
     """Refine a functional map with geodesic-kernel preservation (eq. 11), L-BFGS.
 
     Parameters
@@ -312,10 +312,12 @@ def refine_fmap_kernels(c0, jmats1, jmats2, normalize=True, maxiter=200, tol=1e-
         Maximum L-BFGS iterations.
     tol : float
         L-BFGS ``ftol``.
+    return_energy : bool
+        Also return the final energy (to rank several starting maps).
 
     Returns
     -------
-    (k, k) array
+    (k, k) array, and the energy (float) if ``return_energy``.
     """
     k = c0.shape[0]
     j1 = np.asarray(jmats1, float).reshape(-1, k, k)
@@ -332,4 +334,23 @@ def refine_fmap_kernels(c0, jmats1, jmats2, normalize=True, maxiter=200, tol=1e-
     res = scipy.optimize.minimize(
         fun, c0.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": maxiter, "ftol": tol, "gtol": 1e-12}
     )
+    if return_energy:
+        return res.x.reshape(k, k), float(res.fun)
     return res.x.reshape(k, k)
+
+
+def sign_flip_starts(C, n_flip=3):
+    """``C`` and its copies with the signs of rows ``1..n_flip`` flipped (``2^n_flip`` maps).
+
+    Descriptors such as WKS are blind to the signs of eigenfunctions, so the
+    antisymmetric part of eq. 5's solution is often wrong (paper 3.2.2); refining
+    each start with :func:`refine_fmap_kernels` and keeping the lowest energy
+    explores those alternatives.
+    """
+    n_flip = min(n_flip, C.shape[0] - 1)
+    out = []
+    for bits in range(2**n_flip):
+        s = np.ones(C.shape[0])
+        s[1 : n_flip + 1] = [-1 if bits >> b & 1 else 1 for b in range(n_flip)]
+        out.append(s[:, None] * C)
+    return out

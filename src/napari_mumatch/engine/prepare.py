@@ -19,7 +19,7 @@ from . import descriptors, geodesics, spectral
 from .cache import Cache, content_key
 from .config import Config
 from .errors import MeshError
-from .mesh import Mesh, edge_lengths
+from .mesh import Mesh
 from .mesh_io import read_mesh
 from .resample import Provenance, resample
 
@@ -171,15 +171,14 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     done("eigenpairs")
 
     stage("geodesics")
-    t = gc.heat_t_factor * float(np.mean(edge_lengths(v, f))) ** 2
     n = len(v)
     if n <= gc.dense_max_vertices:
-        G = _geodesics(v, f, None, gc.method, t)
+        G = _geodesics(v, f, None, gc.method, gc.heat_t_factor)
         G = np.ascontiguousarray(G, dtype=np.float32)
         mu = geodesics.mean_geodesic_distance(G, mass)
     else:
         src = np.linspace(0, n - 1, N_GEODESIC_SAMPLES).astype(np.int64)
-        rows = _geodesics(v, f, src, gc.method, t)
+        rows = _geodesics(v, f, src, gc.method, gc.heat_t_factor)
         mu = float(np.sum(mass[src][:, None] * rows * mass[None, :]) / (mass[src].sum() * mass.sum()))
         G = None
     if not np.isfinite(mu) or mu <= 0:
@@ -199,7 +198,7 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     )
 
 
-def _geodesics(v, f, sources, method, t):
+def _geodesics(v, f, sources, method, t_factor):
     if method == "exact":
         return geodesics.exact_geodesics(v, f, sources=sources)
-    return geodesics.heat_geodesics(v, f, sources=sources, t=t)
+    return geodesics.heat_geodesics(v, f, sources=sources, t_factor=t_factor)

@@ -58,7 +58,7 @@ def groom_to_folder(labels_file, output, config: Config | None = None, spacing=N
     stem = safe_name(labels_file.stem.removesuffix(".ome"))
     g = config.groom
     objects = groom_labels(volume, spacing=spacing, labels_to_use=labels, smooth=g.smooth, clean=g.clean,
-                           margin=g.margin, n_vertices=resample_to, progress=progress)
+                           margin=g.margin, min_vertices=g.min_vertices, n_vertices=resample_to, progress=progress)
     table = objects_table(objects)
     meshes = []
     for obj, row in zip(objects, table):
