@@ -49,9 +49,8 @@ from napari_mumatch.engine.samples import ellipsoid_mesh
 from napari_mumatch.engine.config import Config
 from napari_mumatch.engine.prepare import prepare
 from napari_mumatch.engine.cache import Cache
-m = ellipsoid_mesh((1.0, 0.7, 0.5), subdivisions=6)
-import numpy as np
-idx = np.arange(m.n_vertices)
+from napari_mumatch.engine.resample import resample
+m, _, _ = resample(ellipsoid_mesh((1.0, 0.7, 0.5), subdivisions=6), {n})  # a 20,000-vertex input
 t = time.perf_counter()
 p = prepare(m, Config().replace('resample', n_vertices={n}), cache=Cache(enabled=False))
 dt = time.perf_counter() - t

@@ -73,7 +73,11 @@ def eigenpairs(L: sp.spmatrix, mass: np.ndarray, k: int) -> tuple[np.ndarray, np
     # A fixed, generic start vector makes ARPACK deterministic (its default is random).
     v0 = np.cos(np.arange(n) * 0.7548776662) + 1.5
     sigma = -1e-6 * float(np.mean(L.diagonal()) / np.mean(mass))
-    evals, evecs = sla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0, tol=1e-10)
+    # One BLAS thread: ARPACK's many small dense updates run ~8x slower with OpenBLAS threads.
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):
+        evals, evecs = sla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0, tol=1e-10)
     order = np.argsort(evals)
     evals, evecs = evals[order], evecs[:, order]
     evals[0] = max(evals[0], 0.0)
