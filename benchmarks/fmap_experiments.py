@@ -152,7 +152,16 @@ def match(s1, s2, args, sign):
         starts = fm.sign_flip_starts(C, args.n_flip) if args.n_flip else [C]
         cands = [fm.refine_fmap_kernels(c, s1.jmats(k), s2.jmats(k), normalize=not args.raw_j, return_energy=True)
                  for c in starts]
-        C = min(cands, key=lambda ce: ce[1])[0]
+        if args.select_by_distortion and len(cands) > 1:
+            sub = (s1.fps, s2.fps) if args.zo_sub else None
+
+            def score(c):
+                p = rf.zoomout(c, s1.evecs, s2.evecs, s2.mass, args.k_max, args.step, subsample=sub, return_all=True)[1]
+                return rf.map_distortion(p, s1.geodesics, s2.geodesics, n_samples=4000, seed=0)
+
+            C = min(cands, key=lambda ce: score(ce[0]))[0]
+        else:
+            C = min(cands, key=lambda ce: ce[1])[0]
         t["eq11"] = time.perf_counter() - t0
         out["eq11"] = rf.pointmap_from_fmap(C, s1.evecs, s2.evecs)
     t0 = time.perf_counter()
@@ -271,6 +280,7 @@ def main():
     p.add_argument("--kernel", action="store_true")
     p.add_argument("--raw-j", action="store_true")
     p.add_argument("--n-flip", type=int, default=0)
+    p.add_argument("--select-by-distortion", action="store_true")
     p.add_argument("--pmf", action="store_true")
     p.add_argument("--pmf-iter", type=int, default=1)
     p.add_argument("--pmf-start", type=float, default=0.3)
