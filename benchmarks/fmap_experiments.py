@@ -286,7 +286,61 @@ def main():
     p.add_argument("--pmf-start", type=float, default=0.3)
     p.add_argument("--pmf-stop", type=float, default=0.3)
     p.add_argument("--pmf-samples", type=int, default=None)
-    run(p.parse_args())
+    p.add_argument("--rigid", action="store_true", help="teeth: extrinsic PCA+ICP starts")
+    a = p.parse_args()
+    run_rigid(a) if a.rigid else run(a)
+
+
+
+# ------------------------------------------- extrinsic starts (scratch, for teeth)
+
+
+def rigid_starts(v1, v2, n_icp=10):
+    """p2p_21 maps from PCA alignment (8 axis sign patterns, reflections included) + ICP."""
+    from scipy.spatial import cKDTree
+
+    x1, x2 = v1 - v1.mean(0), v2 - v2.mean(0)
+    e1 = np.linalg.svd(x1, full_matrices=False)[2]
+    e2 = np.linalg.svd(x2, full_matrices=False)[2]
+    tree = cKDTree(x1)
+    out = []
+    for signs in itertools.product([1, -1], repeat=3):
+        r = e1.T @ np.diag(signs) @ e2  # x2 @ r.T lands near x1's frame
+        y = x2 @ r.T
+        for _ in range(n_icp):  # orthogonal Procrustes with the reflection fixed by the start
+            p = tree.query(y)[1]
+            u, _, vt = np.linalg.svd((x1[p] - x1[p].mean(0)).T @ (y - y.mean(0)))
+            d = np.sign(np.linalg.det(u @ vt))
+            y = (y - y.mean(0)) @ (u @ np.diag([1, 1, d]) @ vt).T + x1[p].mean(0)
+        out.append((tree.query(y)[1], int(np.prod(signs) * np.sign(np.linalg.det(e1) * np.linalg.det(e2)))))
+    return out
+
+
+def run_rigid(args):
+    shapes, gt = load_teeth(args)
+    pairs = list(itertools.combinations(sorted(shapes), 2))
+    rng = np.random.default_rng(0)
+    if args.pairs < len(pairs):
+        pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), args.pairs, replace=False))]
+    res = {"icp": [], "zo": [], "pmf": []}
+    for a, b in pairs:
+        s1, s2 = shapes[a], shapes[b]
+        t0 = time.perf_counter()
+        best = None
+        for p2p, _ in rigid_starts(s1.vertices, s2.vertices):
+            C = rf.fmap_from_pointmap(p2p, s1.evecs[:, : args.k], s2.evecs[:, : args.k], s2.mass)
+            sub = (s1.fps, s2.fps) if args.zo_sub else None
+            pz = rf.zoomout(C, s1.evecs, s2.evecs, s2.mass, args.k_max, args.step, subsample=sub, return_all=True)[1]
+            dist = rf.map_distortion(pz, s1.geodesics, s2.geodesics, n_samples=4000)
+            if best is None or dist < best[0]:
+                best = (dist, p2p, pz)
+        sig = rf.pmf_sigmas(args.pmf_iter, args.pmf_start, args.pmf_stop)
+        pp = rf.product_manifold_filter(best[2], s1.geodesics, s2.geodesics, s1.mu, s2.mu, sig, n_samples=args.pmf_samples)
+        for key, p in zip(res, (best[1], best[2], pp)):
+            res[key].append(errors_2to1(p, s1, gt[a], gt[b]).mean() * 100)
+        print(a, b, " ".join(f"{k}={v[-1]:.2f}" for k, v in res.items()), f"t={time.perf_counter() - t0:.2f}s", flush=True)
+    for k, v in res.items():
+        print(f"rigid-start {k}: mean {np.mean(v):.2f} median {np.median(v):.2f}")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,24 @@ contributions:
     - id: napari-mumatch.sample_cells
       python_name: napari_mumatch._sample_data:cells
       title: Sample cell label volume
+    - id: napari-mumatch.get_reader
+      python_name: napari_mumatch._reader:get_reader
+      title: Open a surface mesh
+    - id: napari-mumatch.write_surface
+      python_name: napari_mumatch._writer:write_surface
+      title: Save a Surface layer as a mesh
+    - id: napari-mumatch.groom_widget
+      python_name: napari_mumatch._widgets.groom:GroomWidget
+      title: Surfaces from labels
+  readers:
+    - command: napari-mumatch.get_reader
+      filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtp"]
+      accepts_directories: false
+  writers:
+    - command: napari-mumatch.write_surface
+      layer_types: ["surface"]
+      filename_extensions: [".ply", ".obj"]
+      display_name: mesh (per-vertex values kept in PLY)
   sample_data:
     - command: napari-mumatch.sample_limb_buds
       key: limb_buds
@@ -15,3 +33,10 @@ contributions:
     - command: napari-mumatch.sample_cells
       key: cells
       display_name: Cells (label volume)
+  widgets:
+    - command: napari-mumatch.groom_widget
+      display_name: Surfaces from labels
+  menus:
+    # Labels -> Surface layers is a layer-type conversion (NAP-6 contributable menu).
+    napari/layers/layer_type:
+      - command: napari-mumatch.groom_widget

@@ -1,0 +1,239 @@
+"""Correspondence benchmark: TEETH landmark error and FAUST dense error, side by side
+with pyFM (pyfmaps, its README's pipeline with the orientation term) and rigid ICP
+with reflections allowed.
+
+    python benchmarks/correspondence.py [--teeth] [--faust] [--max-pairs K] [--methods ours,pyfm,icp]
+        [--variants]  # also the ablation rows (no PMF, no kernel refinement)
+
+Errors follow ../shared/data/README.md: geodesic distance on the target between the
+mapped point and the ground truth, divided by sqrt(area of the target), x100.
+Geodesics for evaluation are heat-method distances on the raw (~5000-vertex) target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from _common import SHARED, machine, need_shared, table
+
+from napari_mumatch.engine.cache import Cache
+from napari_mumatch.engine.config import Config
+from napari_mumatch.engine.geodesics import heat_geodesics
+from napari_mumatch.engine.mesh import surface_area
+from napari_mumatch.engine.mesh_io import read_mesh
+
+
+# ----------------------------------------------------------------------------- data sets
+
+
+def teeth_pairs(seed=0):
+    root = need_shared("teeth")
+    fam = {r["name"]: r["family"] for r in csv.DictReader(open(root / "classification.csv"))}
+    names = sorted(fam)
+    within = [(a, b) for a, b in itertools.combinations(names, 2) if fam[a] == fam[b] and fam[a] != "NA"]
+    cross = [(a, b) for a, b in itertools.combinations(names, 2) if fam[a] != fam[b]]
+    rng = np.random.default_rng(seed)
+    cross = [cross[i] for i in sorted(rng.choice(len(cross), len(within), replace=False))]
+    lm = {r["name"]: np.array([int(r[f"lmk{i}"]) for i in range(1, 17)]) for r in csv.DictReader(open(root / "landmarks.csv"))}
+    paths = {n: root / "meshes" / f"{n}.off" for n in names}
+    return [(a, b, "within") for a, b in within] + [(a, b, "cross") for a, b in cross], paths, lm
+
+
+def faust_pairs():
+    root = need_shared("faust_5k")
+    names = sorted(p.stem for p in (root / "meshes").glob("*.off"))
+    gt = {n: np.loadtxt(root / "corres" / f"{n}.vts", dtype=np.int64) - 1 for n in names}
+    sym = {n: np.loadtxt(root / "corres" / f"{n}.sym.vts", dtype=np.int64) - 1 for n in names}
+    paths = {n: root / "meshes" / f"{n}.off" for n in names}
+    return [(a, b, "faust") for a, b in itertools.combinations(names, 2)], paths, gt, sym
+
+
+class Evaluator:
+    """Geodesic errors on raw targets, with per-target distance rows cached."""
+
+    def __init__(self, paths):
+        self.paths, self.meshes, self.rows, self.scale = paths, {}, {}, {}
+
+    def mesh(self, name):
+        if name not in self.meshes:
+            m = read_mesh(self.paths[name])
+            self.meshes[name] = m
+            self.scale[name] = np.sqrt(surface_area(m.vertices, m.faces))
+        return self.meshes[name]
+
+    def errors(self, target, mapped, truth):
+        """Geodesic distance on ``target`` between mapped[i] and truth[i], / sqrt(area)."""
+        m = self.mesh(target)
+        key = (target, truth.tobytes())
+        if key not in self.rows:
+            uniq, inv = np.unique(truth, return_inverse=True)
+            self.rows[key] = (heat_geodesics(m.vertices, m.faces, sources=uniq), inv)
+        rows, inv = self.rows[key]
+        return rows[inv, mapped] / self.scale[target]
+
+
+# ----------------------------------------------------------------------------- methods
+
+
+def run_ours(a_path, b_path, cfg, cache):
+    from napari_mumatch.engine.match import match
+    from napari_mumatch.engine.prepare import prepare
+
+    t0 = time.perf_counter()
+    pa = prepare(read_mesh(a_path), cfg, cache=cache)
+    pb = prepare(read_mesh(b_path), cfg, cache=cache)
+    t1 = time.perf_counter()
+    corr = match(pa, pb, cfg)
+    t2 = time.perf_counter()
+    return corr.input_map, {"prep_s": t1 - t0, "match_s": t2 - t1, "reflected": corr.reflected}
+
+
+def run_pyfm(a_path, b_path, state):
+    """pyFM's README pipeline (WKS, K=30, orientation term on, ZoomOut).
+
+    pyFM's point map ``p2p_21`` sends mesh2 to mesh1, so mesh1 is the target B and
+    mesh2 the source A: the result maps every vertex of A to a vertex of B.
+    """
+    from pyFM.functional import FunctionalMapping
+    from pyFM.mesh import TriMesh
+
+    t0 = time.perf_counter()
+    m_b = TriMesh(*_vf(b_path), area_normalize=True, center=True)
+    m_a = TriMesh(*_vf(a_path), area_normalize=True, center=True)
+    model = FunctionalMapping(m_b, m_a)
+    model.preprocess(descr_type="WKS", subsample_step=2, verbose=False)
+    t1 = time.perf_counter()
+    model.fit(K=30, w_descr=1e0, w_lap=1e-1, w_dcomm=1e0, w_orient=1e0, verbose=False)
+    fm = model.zoomout_refine(nit=16, step=5, verbose=False)
+    p2p_ab = model.get_p2p(fm)
+    t2 = time.perf_counter()
+    return p2p_ab, {"prep_s": t1 - t0, "match_s": t2 - t1, "reflected": ""}
+
+
+def _vf(path):
+    m = read_mesh(path)
+    return m.vertices, m.faces
+
+
+def run_icp(a_path, b_path, state, iters=60):
+    """Rigid ICP from the 8 PCA-axis alignments (4 rotations, 4 reflections); best residual wins."""
+    t0 = time.perf_counter()
+    a, b = read_mesh(a_path).vertices, read_mesh(b_path).vertices
+    ca, cb = a - a.mean(0), b - b.mean(0)
+    sa, sb = np.sqrt((ca**2).sum(1).mean()), np.sqrt((cb**2).sum(1).mean())
+    ca, cb = ca / sa, cb / sb
+    ua = np.linalg.svd(ca, full_matrices=False)[2].T
+    ub = np.linalg.svd(cb, full_matrices=False)[2].T
+    tree = cKDTree(cb)
+    best = None
+    for signs in itertools.product([1, -1], repeat=3):
+        R = ub @ np.diag(signs) @ ua.T
+        x = ca @ R.T
+        for _ in range(iters):
+            d, j = tree.query(x)
+            y = cb[j]
+            mx, my = x.mean(0), y.mean(0)
+            u, _, vt = np.linalg.svd((x - mx).T @ (y - my))
+            Rk = (u @ vt).T  # reflections allowed: no determinant fix
+            x = (x - mx) @ Rk.T + my
+        d, j = tree.query(x)
+        if best is None or d.mean() < best[0]:
+            best = (d.mean(), j, np.linalg.det(R) < 0)
+    return best[1], {"prep_s": 0.0, "match_s": time.perf_counter() - t0, "reflected": bool(best[2])}
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def summarise(name, errs, rows, extra=""):
+    e = np.concatenate(errs) if errs else np.array([np.nan])
+    per_pair = [x.mean() for x in errs]
+    return {
+        "method": name, "pairs": len(errs), "mean_x100": 100 * float(np.mean(per_pair)),
+        "median_x100": 100 * float(np.median(e)), "<=0.05": float(np.mean(e <= 0.05)),
+        "<=0.10": float(np.mean(e <= 0.10)), "<=0.25": float(np.mean(e <= 0.25)),
+        "match_s_median": float(np.median([r["match_s"] for r in rows])),
+        "prep_s_median": float(np.median([r["prep_s"] for r in rows])), **({"flipped": extra} if extra != "" else {}),
+    }
+
+
+def bench_teeth(methods, max_pairs, cfgs, cache):
+    pairs, paths, lm = teeth_pairs()
+    pairs = pairs[:max_pairs] if max_pairs else pairs
+    ev = Evaluator(paths)
+    out = []
+    for method in methods:
+        for label, cfg in (cfgs.items() if method == "ours" else [(method, None)]):
+            errs, rows = [], []
+            for a, b, kind in pairs:
+                if method == "ours":
+                    p2p, info = run_ours(paths[a], paths[b], cfg, cache)
+                else:
+                    p2p, info = {"pyfm": run_pyfm, "icp": run_icp}[method](paths[a], paths[b], None)
+                errs.append(ev.errors(b, p2p[lm[a]], lm[b]))
+                rows.append(info)
+            out.append(summarise(label, errs, rows))
+            print(table([out[-1]]), flush=True)
+    return out
+
+
+def bench_faust(methods, max_pairs, cfgs, cache):
+    pairs, paths, gt, sym = faust_pairs()
+    pairs = pairs[:max_pairs] if max_pairs else pairs
+    ev = Evaluator(paths)
+    out = []
+    for method in methods:
+        for label, cfg in (cfgs.items() if method == "ours" else [(method, None)]):
+            errs, rows, flips = [], [], 0
+            for a, b, _ in pairs:
+                if method == "ours":
+                    p2p, info = run_ours(paths[a], paths[b], cfg, cache)
+                else:
+                    p2p, info = {"pyfm": run_pyfm, "icp": run_icp}[method](paths[a], paths[b], None)
+                e = ev.errors(b, p2p[gt[a]], gt[b])
+                e_sym = ev.errors(b, p2p[gt[a]], sym[b])
+                flips += int(e_sym.mean() < e.mean())
+                errs.append(e)
+                rows.append(info)
+            out.append(summarise(label, errs, rows, extra=flips))
+            print(table([out[-1]]), flush=True)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--teeth", action="store_true")
+    ap.add_argument("--faust", action="store_true")
+    ap.add_argument("--max-pairs", type=int, default=0)
+    ap.add_argument("--methods", default="ours,pyfm,icp")
+    ap.add_argument("--variants", action="store_true", help="also the ablation rows of our pipeline")
+    args = ap.parse_args()
+    if not (args.teeth or args.faust):
+        args.teeth = args.faust = True
+    cfg = Config()
+    cfgs = {"ours (full)": cfg}
+    if args.variants:
+        cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
+        cfgs["ours, no kernel refinement"] = cfg.replace("match", kernel_refine=False)
+    methods = args.methods.split(",")
+    print(f"machine: {machine()}\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Cache(tmp)
+        if args.teeth:
+            print("## TEETH (16 landmarks; within-family pairs + as many cross-family pairs)\n")
+            print(table(bench_teeth(methods, args.max_pairs, cfgs, cache)), "\n", flush=True)
+        if args.faust:
+            print("## FAUST (dense ground truth, 45 pairs; flipped = closer to the left-right mirrored truth)\n")
+            print(table(bench_faust(methods, args.max_pairs, cfgs, cache)), "\n", flush=True)
+
+
+if __name__ == "__main__":
+    main()
