@@ -229,7 +229,8 @@ def run(args):
             hyp[sign] = match(s1, s2, args, sign)
         tpair = time.perf_counter() - tp
         dists = {s: hyp[s][2] for s in signs}
-        chosen = min(signs, key=lambda s: dists[s] * (1 if s == 1 else args.reflect_margin))
+        # A reflection must beat the orientation-preserving map by the margin (symmetric bodies).
+        chosen = min(signs, key=lambda s: dists[s] * (1 if s == 1 else 1 / args.reflect_margin))
         line = f"{a}-{b} dist " + " ".join(f"{s:+d}:{dists[s]:.4f}" for s in signs) + f" ->{chosen:+d} "
         for sign in signs + ["chosen"]:
             out, t, _ = hyp[chosen if sign == "chosen" else sign]

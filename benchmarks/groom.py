@@ -8,7 +8,7 @@
     component, validity check / pymeshfix cleaning + orientation).
 (c) Generation time of the default sample volumes.
 
-Run: ``PYTHONPATH=src python benchmarks/groom.py`` (``--quick`` skips (b)).
+Run: ``python benchmarks/groom.py`` (``--quick`` skips (b)).
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 from scipy import ndimage as ndi
+
+from _common import machine
 
 from napari_mumatch.engine import samples
 from napari_mumatch.engine.grooming import groom_labels
@@ -86,6 +88,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="accuracy table only")
     args = ap.parse_args()
+    print(f"machine: {machine()}\n")
     accuracy_table()
     sample_times()
     if not args.quick:

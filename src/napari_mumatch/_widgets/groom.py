@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
-from magicgui.widgets import CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton, SpinBox
+from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
+                              SpinBox)
 
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
@@ -232,9 +233,11 @@ class GroomWidget(Container):
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self._layer = ComboBox(label="Labels layer", choices=self._labels_choices,
-                               tooltip="The label volume (z, y, x) to turn into surfaces; its scale is the voxel spacing.")
-        self._labels = LineEdit(value="", label="Labels",
-                                tooltip="Empty (or 'all') for every label, or a comma-separated selection, e.g. 1, 3, 5-7.")
+                               tooltip="The label volume (z, y, x) to turn into surfaces; "
+                                       "its scale is the voxel spacing.")
+        self._labels_edit = LineEdit(value="", label="Labels",
+                                     tooltip="Empty (or 'all') for every label, or a comma-separated selection, "
+                                             "e.g. 1, 3, 5-7.")
         self._smooth = FloatSpinBox(value=_GROOM.smooth, min=0.0, max=20.0, step=0.25, label="Smoothing",
                                     tooltip="Gaussian smoothing of each mask before marching cubes, in voxels of the "
                                             "coarsest axis (0 = none; 1 gives accurate area).")
@@ -248,7 +251,7 @@ class GroomWidget(Container):
         self._cancel_btn = PushButton(text="Cancel", enabled=False,
                                       tooltip="Stop after the current label; no surface of this run is added.")
         self._status = Label(value="", tooltip="What the last run did.")
-        super().__init__(widgets=[self._layer, self._labels, self._smooth, self._clean, self._n, self._run_btn,
+        super().__init__(widgets=[self._layer, self._labels_edit, self._smooth, self._clean, self._n, self._run_btn,
                                   self._progress, self._cancel_btn, self._status])
         self._run_btn.changed.connect(self.run)
         self._cancel_btn.changed.connect(self.cancel)
@@ -303,7 +306,7 @@ class GroomWidget(Container):
             if layer.ndim != 3:
                 raise ConfigError(f"{layer.name}: a 3D (z, y, x) Labels layer is needed, this one has "
                                   f"{layer.ndim} dimensions.")
-            settings = GroomSettings(labels=parse_labels(self._labels.value), smooth=float(self._smooth.value),
+            settings = GroomSettings(labels=parse_labels(self._labels_edit.value), smooth=float(self._smooth.value),
                                      clean=bool(self._clean.value), n_vertices=int(self._n.value))
         except MumatchError as exc:
             show_error(str(exc))

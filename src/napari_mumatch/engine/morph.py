@@ -13,9 +13,19 @@ not see rigid motions (or isometric flexes) of the intermediate frames, so, as i
 Kilian et al., a small multiple of the L2 path energy ``sum |P_{t+1} - P_t|^2``
 is added (``regularization``). Optimisation is multi-scale in time: a path with
 few frames is optimised first (from linear interpolation), upsampled in time and
-optimised again, up to ``n_steps`` (scipy L-BFGS with the analytic gradient).
-The mesh itself is not coarsened: at N = 2000 the time hierarchy alone is fast
-enough (see benchmarks/analysis.py).
+optimised again, up to ``n_steps``, by L-BFGS with the analytic gradient.
+
+Solver: scipy's L-BFGS-B converges slowly here (the isometric term is a stiff,
+mesh-Laplacian-like operator, so the iteration count grows with N) and, for
+~10^5 variables, its own per-iteration work dominates. ``method="pcg-lbfgs"``
+(default) is a plain L-BFGS whose initial inverse Hessian is the Gauss-Newton
+Hessian of the energy with edge vectors frozen at their path average: it is a
+Kronecker product ``A_time (x) B`` (1D time Laplacian, and a sparse 3N x 3N edge
+stiffness matrix plus the L2 term), inverted with one sparse LU per level.
+scipy has no preconditioned L-BFGS, hence the ~40 lines below;
+``method="scipy"`` keeps scipy's L-BFGS-B for comparison. The mesh itself is not
+coarsened: with the preconditioner the time hierarchy suffices at N = 2000 (see
+benchmarks/analysis.py).
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 from scipy.optimize import minimize
+from scipy.sparse.linalg import splu
 
 from .errors import MumatchError
 from .mesh import edges as mesh_edges
@@ -106,8 +117,79 @@ def time_levels(n_steps: int, coarsest: int = 2) -> list[int]:
     return levels[::-1]
 
 
+def _preconditioner(P: np.ndarray, E: np.ndarray, lam: float, w_iso: float, w_reg: float):
+    """``g -> H^{-1} g`` for the interior frames, ``H = A_time (x) B`` (Gauss-Newton, edges frozen at their mean)."""
+    T1, N, _ = P.shape
+    T = T1 - 1
+    d = P[:, E[:, 0]] - P[:, E[:, 1]]  # (T+1, m, 3)
+    S = np.einsum("tej,tek->ejk", d, d) / T1  # mean outer product per edge
+    i, j = E[:, 0], E[:, 1]
+    a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    rows = np.concatenate([3 * i[:, None, None] + a, 3 * j[:, None, None] + a,
+                           3 * i[:, None, None] + a, 3 * j[:, None, None] + a]).ravel()
+    cols = np.concatenate([3 * i[:, None, None] + b, 3 * j[:, None, None] + b,
+                           3 * j[:, None, None] + b, 3 * i[:, None, None] + b]).ravel()
+    vals = np.concatenate([S, S, -S, -S]).ravel()
+    K = sparse.csc_matrix((vals, (rows, cols)), shape=(3 * N, 3 * N))
+    B = (8 * T * w_iso) * K + (2 * T * lam * w_reg) * sparse.identity(3 * N, format="csc")
+    lu = splu(B.tocsc())
+    A = 2 * np.eye(T - 1) - np.eye(T - 1, k=1) - np.eye(T - 1, k=-1)
+    Ainv = np.linalg.inv(A)
+
+    def apply(g: np.ndarray) -> np.ndarray:
+        z = lu.solve(np.ascontiguousarray(g.reshape(T - 1, 3 * N).T))  # (3N, T-1)
+        return (z @ Ainv).T.ravel()
+
+    return apply
+
+
+def _lbfgs(fun, x, precond, max_iter: int, tol: float, memory: int = 10):
+    """Preconditioned L-BFGS (two-loop recursion, initial inverse Hessian ``precond``) with Armijo backtracking.
+
+    Stops when the predicted decrease ``g . H^{-1} g / 2`` falls below ``tol * f``,
+    or when the energy no longer decreases.
+    """
+    f, g = fun(x)
+    S, Y, rho = [], [], []
+    it = 0
+    for it in range(1, int(max_iter) + 1):
+        q = g.copy()
+        alpha = []
+        for s, y, r in zip(reversed(S), reversed(Y), reversed(rho)):
+            alpha.append(r * (s @ q))
+            q -= alpha[-1] * y
+        z = precond(q)
+        for s, y, r, al in zip(S, Y, rho, reversed(alpha)):
+            z += s * (al - r * (y @ z))
+        slope = -(g @ z)
+        if slope >= 0:  # not a descent direction: restart from the preconditioned gradient
+            S, Y, rho = [], [], []
+            z = precond(g)
+            slope = -(g @ z)
+        if -slope / 2 <= tol * max(f, 1e-300):
+            break
+        step, ok = 1.0, False
+        for _ in range(30):
+            x_new = x - step * z
+            f_new, g_new = fun(x_new)
+            if f_new <= f + 1e-4 * step * slope:
+                ok = True
+                break
+            step *= 0.5
+        if not ok:
+            break
+        s, y = x_new - x, g_new - g
+        sy = s @ y
+        if sy > 1e-12 * np.sqrt((s @ s) * (y @ y)):
+            S.append(s), Y.append(y), rho.append(1.0 / sy)
+            if len(S) > memory:
+                S.pop(0), Y.pop(0), rho.pop(0)
+        x, f, g = x_new, f_new, g_new
+    return x, f, it
+
+
 def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regularization: float = 1e-3,
-          max_iter: int = 300, tol: float = 1e-7, allow_reflection: bool = False,
+          max_iter: int = 200, tol: float = 1e-6, method: str = "pcg-lbfgs", allow_reflection: bool = False,
           return_info: bool = False):
     """As-isometric-as-possible morph from ``V1`` to ``V2`` (corresponding rows).
 
@@ -124,11 +206,15 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
     regularization : float
         Weight of the L2 path energy relative to the isometric energy (both are
         normalised: squared-edge-length changes by the squared mean edge length,
-        displacements by the RMS radius). Smaller is more isometric but slower to converge.
+        displacements by the RMS radius). Smaller is more isometric.
     max_iter : int
-        L-BFGS iterations per level of the time hierarchy.
+        Iterations per level of the time hierarchy.
     tol : float
-        Gradient tolerance of L-BFGS (``gtol``).
+        Relative tolerance on the energy (scaled so that linear interpolation has
+        energy 1): stop when the predicted decrease is below ``tol`` times the
+        energy (for ``method="scipy"``, L-BFGS-B's ``ftol``).
+    method : {"pcg-lbfgs", "scipy"}
+        Preconditioned L-BFGS (default) or scipy's L-BFGS-B without preconditioner.
     allow_reflection : bool
         Let the alignment reflect ``V2`` (mirror images).
     return_info : bool
@@ -148,12 +234,20 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
         raise MumatchError("V1 or V2 contains NaN or infinite coordinates.")
     if int(n_steps) < 1:
         raise MumatchError(f"n_steps must be at least 1, got {n_steps}.")
+    if method not in ("pcg-lbfgs", "scipy"):
+        raise MumatchError(f"unknown morph method {method!r}; use 'pcg-lbfgs' or 'scipy'.")
+    if regularization <= 0:
+        raise MumatchError(f"regularization must be positive (it fixes rigid motions of the frames), got {regularization}.")
     N = len(V1)
     E = _edges(edges_or_faces, N)
     B = rigid_align(V2, V1, allow_reflection) if align else V2.copy()
     D = _incidence(E, N)
     w_iso, w_reg = _weights(V1, E)
     P = np.stack([V1, B])
+    # Scale so the linear interpolation has energy 1: tolerances are then relative.
+    e0 = _energy(_resample(P, 2), D, regularization, w_iso, w_reg)[0]
+    if e0 > 0:
+        w_iso, w_reg = w_iso / e0, w_reg / e0
     info = {"levels": [], "energy": [], "iterations": [], "linear_energy": None}
     for T in time_levels(int(n_steps)):
         P = _resample(P, T)
@@ -168,11 +262,16 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
             e, g = _energy(P, D, regularization, w_iso, w_reg)
             return e, g[1:-1].ravel()
 
-        res = minimize(fun, P[1:-1].ravel(), jac=True, method="L-BFGS-B",
-                       options={"maxiter": int(max_iter), "gtol": tol, "ftol": 1e-12, "maxcor": 20})
-        P[1:-1] = res.x.reshape(shape)
+        if method == "scipy":
+            res = minimize(fun, P[1:-1].ravel(), jac=True, method="L-BFGS-B",
+                           options={"maxiter": int(max_iter), "gtol": 1e-12, "ftol": tol, "maxcor": 10})
+            x, f, nit = res.x, res.fun, res.nit
+        else:
+            pre = _preconditioner(P, E, regularization, w_iso, w_reg)
+            x, f, nit = _lbfgs(fun, P[1:-1].ravel().copy(), pre, max_iter, tol)
+        P[1:-1] = x.reshape(shape)
         info["levels"].append(T)
-        info["energy"].append(float(res.fun))
-        info["iterations"].append(int(res.nit))
+        info["energy"].append(float(f))
+        info["iterations"].append(int(nit))
     P[0], P[-1] = V1, B
     return (P, info) if return_info else P
