@@ -91,6 +91,11 @@ def icp(src, dst, max_iter: int = 50, allow_reflection: bool = False, tol: float
         trim: float = 0.0, init: tuple | None = None):
     """Rigid point-to-point iterative closest point (Besl and McKay 1992).
 
+    A local method: it needs a starting pose near the answer (here it refines a
+    TPS warp). On smooth surfaces sampled by vertices, point-to-point matching
+    can stall once the residual is about the sampling distance (the points
+    slide along the surface); the rigid fit is then only that accurate.
+
     Parameters
     ----------
     src : (n, 3) array_like
@@ -106,7 +111,7 @@ def icp(src, dst, max_iter: int = 50, allow_reflection: bool = False, tol: float
     trim : float in [0, 1)
         Fraction of the worst pairs ignored at each iteration (partial overlap).
     init : (R, t), optional
-        Starting transform.
+        Starting transform; by default the identity rotation with the centroids matched.
 
     Returns
     -------
@@ -120,7 +125,10 @@ def icp(src, dst, max_iter: int = 50, allow_reflection: bool = False, tol: float
     if not 0.0 <= trim < 1.0:
         raise MumatchError(f"trim must be in [0, 1), got {trim}.")
     tree = cKDTree(dst)
-    R, t = (np.eye(3), np.zeros(3)) if init is None else (np.asarray(init[0], float), np.asarray(init[1], float))
+    if init is None:
+        R, t = np.eye(3), dst.mean(axis=0) - src.mean(axis=0)
+    else:
+        R, t = np.asarray(init[0], dtype=np.float64), np.asarray(init[1], dtype=np.float64)
     scale = np.sqrt(np.mean(np.sum((dst - dst.mean(0)) ** 2, axis=1))) or 1.0
     prev = np.inf
     keep = len(src) - int(trim * len(src))

@@ -34,6 +34,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import minimize
 from scipy.sparse.linalg import splu
+from threadpoolctl import threadpool_limits
 
 from .errors import MumatchError
 from .mesh import edges as mesh_edges
@@ -151,7 +152,7 @@ def _lbfgs(fun, x, precond, max_iter: int, tol: float, memory: int = 10):
     """
     f, g = fun(x)
     S, Y, rho = [], [], []
-    it = 0
+    it, last = 0, 1.0
     for it in range(1, int(max_iter) + 1):
         q = g.copy()
         alpha = []
@@ -168,7 +169,7 @@ def _lbfgs(fun, x, precond, max_iter: int, tol: float, memory: int = 10):
             slope = -(g @ z)
         if -slope / 2 <= tol * max(f, 1e-300):
             break
-        step, ok = 1.0, False
+        step, ok = min(1.0, 2.0 * last), False  # start near the last accepted step: fewer evaluations
         for _ in range(30):
             x_new = x - step * z
             f_new, g_new = fun(x_new)
@@ -178,6 +179,7 @@ def _lbfgs(fun, x, precond, max_iter: int, tol: float, memory: int = 10):
             step *= 0.5
         if not ok:
             break
+        last = step
         s, y = x_new - x, g_new - g
         sy = s @ y
         if sy > 1e-12 * np.sqrt((s @ s) * (y @ y)):
@@ -189,7 +191,7 @@ def _lbfgs(fun, x, precond, max_iter: int, tol: float, memory: int = 10):
 
 
 def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regularization: float = 1e-3,
-          max_iter: int = 200, tol: float = 1e-6, method: str = "pcg-lbfgs", allow_reflection: bool = False,
+          max_iter: int = 40, tol: float = 1e-5, method: str = "pcg-lbfgs", allow_reflection: bool = False,
           return_info: bool = False):
     """As-isometric-as-possible morph from ``V1`` to ``V2`` (corresponding rows).
 
@@ -237,7 +239,9 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
     if method not in ("pcg-lbfgs", "scipy"):
         raise MumatchError(f"unknown morph method {method!r}; use 'pcg-lbfgs' or 'scipy'.")
     if regularization <= 0:
-        raise MumatchError(f"regularization must be positive (it fixes rigid motions of the frames), got {regularization}.")
+        raise MumatchError(
+            f"regularization must be positive (it fixes rigid motions of the frames), got {regularization}."
+        )
     N = len(V1)
     E = _edges(edges_or_faces, N)
     B = rigid_align(V2, V1, allow_reflection) if align else V2.copy()
@@ -249,7 +253,17 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
     if e0 > 0:
         w_iso, w_reg = w_iso / e0, w_reg / e0
     info = {"levels": [], "energy": [], "iterations": [], "linear_energy": None}
-    for T in time_levels(int(n_steps)):
+    # One BLAS thread: the many vector products and SuperLU solves on ~1e5 values run
+    # several times slower with threaded OpenBLAS on a busy machine (measured 7x here).
+    with threadpool_limits(1, user_api="blas"):
+        P = _optimise_levels(P, D, E, int(n_steps), regularization, w_iso, w_reg, method, max_iter, tol, info)
+    P[0], P[-1] = V1, B
+    return (P, info) if return_info else P
+
+
+def _optimise_levels(P, D, E, n_steps, regularization, w_iso, w_reg, method, max_iter, tol, info):
+    """The multi-scale loop of :func:`morph`: optimise, upsample in time, repeat."""
+    for T in time_levels(n_steps):
         P = _resample(P, T)
         if info["linear_energy"] is None:
             info["linear_energy"] = float(_energy(P, D, regularization, w_iso, w_reg)[0])
@@ -273,5 +287,4 @@ def morph(V1, V2, edges_or_faces, n_steps: int = 20, align: bool = True, regular
         info["levels"].append(T)
         info["energy"].append(float(f))
         info["iterations"].append(int(nit))
-    P[0], P[-1] = V1, B
-    return (P, info) if return_info else P
+    return P

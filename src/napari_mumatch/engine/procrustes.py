@@ -79,7 +79,7 @@ class GPAResult:
         return self.scales[i] * points @ self.rotations[i] + self.translations[i]
 
 
-def check_stack(X, name: str = "X", min_specimens: int = 1) -> np.ndarray:
+def check_stack(X, name: str = "X", min_specimens: int = 1, min_vertices: int = 1) -> np.ndarray:
     """Validate a stack of corresponded vertex arrays and return it as float64 ``(n, N, 3)``."""
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 3 or X.shape[2] != 3:
@@ -87,10 +87,10 @@ def check_stack(X, name: str = "X", min_specimens: int = 1) -> np.ndarray:
             f"{name} must have shape (n_specimens, n_vertices, 3), got {X.shape}; "
             "stack the corresponded vertex arrays of the specimens."
         )
-    if X.shape[0] < min_specimens or X.shape[1] < 3:
+    if X.shape[0] < min_specimens or X.shape[1] < min_vertices:
         raise MumatchError(
             f"{name} has {X.shape[0]} specimens of {X.shape[1]} vertices; "
-            f"need at least {min_specimens} specimens of at least 3 vertices."
+            f"need at least {min_specimens} specimens of at least {min_vertices} vertices."
         )
     if not np.all(np.isfinite(X)):
         raise MumatchError(f"{name} contains NaN or infinite coordinates; fix or drop those specimens.")
@@ -162,7 +162,9 @@ def _reflection_flags(reflections, n: int) -> np.ndarray:
     if flags.ndim == 0:
         return np.full(n, bool(flags))
     if flags.shape != (n,):
-        raise MumatchError(f"reflections must be None, a bool or {n} flags (one per specimen), got shape {flags.shape}.")
+        raise MumatchError(
+            f"reflections must be None, a bool or {n} flags (one per specimen), got shape {flags.shape}."
+        )
     return flags
 
 
@@ -195,7 +197,7 @@ def gpa(X, scale: bool = True, reflections=None, reference: int = 0, tol: float 
     -------
     GPAResult
     """
-    X = check_stack(X)
+    X = check_stack(X, min_vertices=3)
     n, N, _ = X.shape
     if not -n <= int(reference) < n:
         raise MumatchError(f"reference={reference} is not a specimen index (there are {n} specimens).")

@@ -401,30 +401,38 @@ def plot_distortion(matrix, labels=None, groups=None, path="distortion.png", tit
     D = 0.5 * (M + M.T)
     D = D - np.diag(np.diag(D))
     Z = linkage(squareform(np.maximum(D, 0), checks=False), method="average")
-    ncols = 2 if groups is not None else 1
-    fig = plt.figure(figsize=(6 * ncols + 1, 7))
+    two = groups is not None
+    fig = plt.figure(figsize=(14 if two else 8, 7))
+    sx = 0.5 if two else 1.0  # horizontal scale of the left panel's layout
     try:
-        ax_d = fig.add_axes([0.08, 0.78, 0.8 / ncols - 0.04, 0.15])
+        x0, w = 0.14 * sx, 0.66 * sx
+        ax_d = fig.add_axes([x0, 0.78, w, 0.15])
         order = dendrogram(Z, ax=ax_d, no_labels=True, color_threshold=0, above_threshold_color="k")["leaves"]
+        ax_d.set_xlim(0, 10 * n)  # scipy puts leaf k at x = 10 k + 5
         ax_d.axis("off")
-        ax_m = fig.add_axes([0.08, 0.12, 0.8 / ncols - 0.04, 0.64])
+        ax_m = fig.add_axes([x0, 0.12, w, 0.64])
         im = ax_m.imshow(D[np.ix_(order, order)], cmap="viridis", aspect="auto", interpolation="nearest")
         fs = max(4, min(9, 300 // n))
         ax_m.set_xticks(range(n), [labels[i] for i in order], rotation=90, fontsize=fs)
-        ax_m.set_yticks(range(n), [labels[i] for i in order], fontsize=fs)
-        fig.colorbar(im, ax=ax_m, fraction=0.046, pad=0.02)
-        if groups is not None:
+        ax_m.set_yticks([])
+        fig.colorbar(im, cax=fig.add_axes([x0 + w + 0.01, 0.12, 0.015, 0.64]))
+        ax_s = fig.add_axes([x0 - 0.02, 0.12, 0.015, 0.64])
+        codes = np.zeros(n, int) if groups is None else np.unique(np.asarray(groups), return_inverse=True)[1]
+        ax_s.imshow(codes[order][:, None], cmap="tab10", vmin=0, vmax=9, aspect="auto", interpolation="nearest")
+        ax_s.set_xticks([])
+        ax_s.set_yticks(range(n), [labels[i] for i in order], fontsize=fs)
+        if two:
             blocks, names = distortion_matrix(M, groups)
-            codes = np.unique(np.asarray(groups), return_inverse=True)[1]
-            ax_m.scatter(np.full(n, -1.0), range(n), c=codes[order], cmap="tab10", marker="s", s=12, clip_on=False)
-            ax_b = fig.add_axes([0.58, 0.12, 0.36, 0.64])
+            ax_b = fig.add_axes([0.58, 0.12, 0.32, 0.64])
             im_b = ax_b.imshow(blocks, cmap="viridis", interpolation="nearest")
             ax_b.set_xticks(range(len(names)), [str(x) for x in names], rotation=45)
             ax_b.set_yticks(range(len(names)), [str(x) for x in names])
+            mid = np.nanmean(blocks)
             for (i, j), val in np.ndenumerate(blocks):
-                ax_b.text(j, i, f"{val:.3g}", ha="center", va="center", color="w", fontsize=8)
+                ax_b.text(j, i, f"{val:.3g}", ha="center", va="center", fontsize=8,
+                          color="k" if val > mid else "w")
             ax_b.set_title("group means")
-            fig.colorbar(im_b, ax=ax_b, fraction=0.046, pad=0.02)
+            fig.colorbar(im_b, cax=fig.add_axes([0.91, 0.12, 0.015, 0.64]))
         if title:
             fig.suptitle(title)
         with atomic_path(path) as tmp:

@@ -1,0 +1,159 @@
+"""Deep functional maps: differentiable eq. 5, loss gradients, training, model files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from napari_mumatch.engine.cache import Cache  # noqa: E402
+from napari_mumatch.engine.config import Config  # noqa: E402
+from napari_mumatch.engine.dfm import (  # noqa: E402
+    DFMConfig, DFMModel, DescriptorNet, MeshTensors, descriptor_settings, functional_map, load_model, pair_loss,
+    save_model, soft_map,
+)
+from napari_mumatch.engine.dfm_train import train, training_pairs  # noqa: E402
+from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
+from napari_mumatch.engine.functional_map import fmap_least_squares  # noqa: E402
+from napari_mumatch.engine.prepare import prepare  # noqa: E402
+from napari_mumatch.engine.samples import ellipsoid_mesh, sphere_mesh  # noqa: E402
+
+SMALL = (Config().replace("resample", n_vertices=300).replace("spectral", n_eigen=30)
+         .replace("descriptors", n_eigen=30, n_hks=8, n_wks=8))
+
+
+@pytest.fixture(scope="module")
+def shapes():
+    cache = Cache(enabled=False)
+    meshes = [ellipsoid_mesh((1.0, 0.7, 0.5)), ellipsoid_mesh((1.0, 0.6, 0.45)), sphere_mesh()]
+    return [prepare(m, SMALL, cache=cache) for m in meshes]
+
+
+def test_functional_map_matches_numpy(shapes):
+    a, b = shapes[:2]
+    k = 12
+    ref = fmap_least_squares(a.descriptors, b.descriptors, a.evecs, b.evecs, a.mass, b.mass, a.evals, b.evals, k)
+    m1, m2 = (MeshTensors.from_prepared(p, k, torch.float64) for p in (a, b))
+    got = functional_map(torch.as_tensor(a.descriptors), torch.as_tensor(b.descriptors), m1, m2, 1e-2)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-8, atol=1e-10)
+
+
+def test_soft_map_is_a_distribution_and_identity_is_sharp(shapes):
+    a = shapes[0]
+    m = MeshTensors.from_prepared(a, 30, torch.float64)
+    idx = np.arange(0, a.n_vertices, 3)
+    for soft in ("spectral", "softmax"):
+        P = soft_map(torch.eye(30, dtype=torch.float64), m, m, idx, idx, soft, 0.01)
+        np.testing.assert_allclose(P.sum(1).numpy(), 1.0)
+        # Identity map of a shape onto itself: most mass on (or next to) the diagonal.
+        assert (P.argmax(1).numpy() == np.arange(len(idx))).mean() > 0.9
+
+
+def test_loss_lower_for_identity_than_for_scrambled_descriptors(shapes):
+    a = shapes[0]
+    m = MeshTensors.from_prepared(a, 20, torch.float64)
+    x = torch.as_tensor(a.descriptors)
+    idx = np.arange(0, a.n_vertices, 2)
+    same = pair_loss(x, x, m, m, idx, idx)
+    perm = np.random.default_rng(0).permutation(a.n_vertices)
+    scrambled = pair_loss(x, x[perm], m, m, idx, idx)
+    assert same < 0.5 * scrambled
+
+
+def test_loss_gradient_matches_finite_differences(shapes):
+    a, b = shapes[:2]
+    k = 6
+    m1, m2 = (MeshTensors.from_prepared(p, k, torch.float64) for p in (a, b))
+    torch.manual_seed(0)
+    net = DescriptorNet(16, 5, n_layers=3).double()
+    rng = np.random.default_rng(0)
+    i1, i2 = np.sort(rng.choice(a.n_vertices, 30, replace=False)), np.sort(rng.choice(b.n_vertices, 30, replace=False))
+    x1 = torch.as_tensor(a.descriptors).clone().requires_grad_(True)
+    x2 = torch.as_tensor(b.descriptors).clone().requires_grad_(True)
+    for soft in ("spectral", "softmax"):
+        def f(u, v):
+            return pair_loss(net(u), net(v), m1, m2, i1, i2, 1e-2, soft, 0.1)
+
+        assert torch.autograd.gradcheck(f, (x1, x2), eps=1e-6, atol=1e-5, rtol=1e-3)
+    loss = pair_loss(net(x1), net(x2), m1, m2, i1, i2)
+    grads = torch.autograd.grad(loss, list(net.parameters()))
+    assert all(torch.isfinite(g).all() for g in grads)
+
+
+def _cfg(**kw):
+    base = dict(k=12, n_samples=120, max_steps=30, val_every=10, batch_pairs=1, lr=5e-3, patience=100, d_out=12,
+                n_layers=4)
+    base.update(kw)
+    return DFMConfig(**base)
+
+
+def test_training_lowers_the_loss_and_is_deterministic(shapes):
+    two = shapes[:2]
+    r1 = train(two, _cfg(), descriptor_settings(SMALL))
+    assert r1.best_val < 0.9 * r1.history[0]["val_loss"]
+    r2 = train(two, _cfg(), descriptor_settings(SMALL))
+    for (k, v), w in zip(r1.model.net.state_dict().items(), r2.model.net.state_dict().values()):
+        assert torch.equal(v, w), k
+    assert r1.model.transform(two[0]).shape == (two[0].n_vertices, 12)
+
+
+def test_interrupt_saves_best_model_and_reraises(shapes, tmp_path):
+    path = tmp_path / "m.pt"
+
+    def stop(info):
+        if info["step"] == 3:
+            raise CancelledError("cancelled")
+
+    with pytest.raises(CancelledError):
+        train(shapes[:2], _cfg(), descriptor_settings(SMALL), progress=stop, save_path=path)
+    assert load_model(path, descriptor_settings(SMALL)).net.d_out == 12
+
+
+def test_save_load_round_trip(shapes, tmp_path):
+    model = DFMModel.new(16, DFMConfig(seed=3), descriptor_settings(SMALL))
+    with torch.no_grad():  # move away from the identity start
+        for p in model.net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    path = save_model(tmp_path / "model.pt", model)
+    back = load_model(path, descriptor_settings(SMALL))
+    out = back.transform(shapes[0])
+    assert out.dtype == np.float64 and out.shape == (shapes[0].n_vertices, 16)
+    np.testing.assert_array_equal(out, model.transform(shapes[0]))
+    assert not np.allclose(out, shapes[0].descriptors)
+    assert back.config.seed == 3
+
+
+def test_load_with_other_descriptor_settings_says_which(tmp_path):
+    model = DFMModel.new(16, DFMConfig(), descriptor_settings(SMALL))
+    path = save_model(tmp_path / "model.pt", model)
+    with pytest.raises(MumatchError, match=r"descriptors\.n_hks=8 .* has 50; set descriptors\.n_hks: 8"):
+        load_model(path, descriptor_settings(Config()))
+
+
+def test_load_foreign_files_fails_clearly(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file at all")
+    with pytest.raises(MumatchError, match="not a napari-mumatch descriptor model"):
+        load_model(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, other)
+    with pytest.raises(MumatchError, match="torch file but not a napari-mumatch"):
+        load_model(other)
+    with pytest.raises(MumatchError, match="does not exist"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_transform_rejects_wrong_descriptor_count(shapes):
+    model = DFMModel.new(10)
+    with pytest.raises(MumatchError, match="expects 10 descriptors"):
+        model.transform(shapes[0])
+
+
+def test_training_pairs():
+    rng = np.random.default_rng(0)
+    assert len(training_pairs(5, "all", rng)) == 10
+    picked = training_pairs(5, "random:4", rng)
+    assert len(set(picked)) == 4 and all(i < j for i, j in picked)
+    with pytest.raises(MumatchError, match="random:K"):
+        training_pairs(5, "some", rng)
