@@ -69,16 +69,18 @@ def test_loss_gradient_matches_finite_differences(shapes):
     net = DescriptorNet(16, 5, n_layers=3).double()
     rng = np.random.default_rng(0)
     i1, i2 = np.sort(rng.choice(a.n_vertices, 30, replace=False)), np.sort(rng.choice(b.n_vertices, 30, replace=False))
-    x1 = torch.as_tensor(a.descriptors).clone().requires_grad_(True)
-    x2 = torch.as_tensor(b.descriptors).clone().requires_grad_(True)
+    x1, x2 = torch.as_tensor(a.descriptors), torch.as_tensor(b.descriptors)
+    # Check d loss / d (per-descriptor input scales): 32 inputs through the network, eq. 5 and the loss.
+    s1 = (1 + 0.1 * torch.rand(16, dtype=torch.float64)).requires_grad_(True)
+    s2 = (1 + 0.1 * torch.rand(16, dtype=torch.float64)).requires_grad_(True)
     for soft in ("spectral", "softmax"):
         def f(u, v):
-            return pair_loss(net(u), net(v), m1, m2, i1, i2, 1e-2, soft, 0.1)
+            return pair_loss(net(x1 * u), net(x2 * v), m1, m2, i1, i2, 1e-2, soft, 0.1)
 
-        assert torch.autograd.gradcheck(f, (x1, x2), eps=1e-6, atol=1e-5, rtol=1e-3)
+        assert torch.autograd.gradcheck(f, (s1, s2), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
     loss = pair_loss(net(x1), net(x2), m1, m2, i1, i2)
     grads = torch.autograd.grad(loss, list(net.parameters()))
-    assert all(torch.isfinite(g).all() for g in grads)
+    assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
 
 
 def _cfg(**kw):
@@ -128,7 +130,7 @@ def test_load_with_other_descriptor_settings_says_which(tmp_path):
     model = DFMModel.new(16, DFMConfig(), descriptor_settings(SMALL))
     path = save_model(tmp_path / "model.pt", model)
     with pytest.raises(MumatchError, match=r"descriptors\.n_hks=8 .* has 50; set descriptors\.n_hks: 8"):
-        load_model(path, descriptor_settings(Config()))
+        load_model(path, descriptor_settings(SMALL.replace("descriptors", n_hks=50)))
 
 
 def test_load_foreign_files_fails_clearly(tmp_path):

@@ -42,9 +42,9 @@ class DFMConfig:
     d_out: int = param(0, "Number of learned descriptors (0 = as many as the input).", (0, 2000))
     k: int = param(30, "Spectral size of the functional maps in the training loss.", (2, 500))
     w_lap: float = param(1e-2, "Weight of the Laplacian commutativity term of eq. 5 in the loss.", (0.0, 1e3))
-    soft: str = param("spectral", "Soft correspondence: spectral (paper eqs. 12-13, squared and row-normalised) "
+    soft: str = param("softmax", "Soft correspondence: spectral (paper eqs. 12-13, squared and row-normalised) "
                       "or softmax (of spectral embedding distances).", choices=("spectral", "softmax"))
-    temperature: float = param(0.05, "Softmax temperature, relative to k (soft: softmax only).", (1e-4, 10.0))
+    temperature: float = param(0.01, "Softmax temperature, relative to k (soft: softmax only).", (1e-4, 10.0))
     n_samples: int = param(500, "Vertices sampled per shape and step for the geodesic loss (bounds memory).", (8, 20000))
     pairs: str = param("all", "Training pairs: all, or random:K (K random pairs).")
     batch_pairs: int = param(4, "Pairs per optimisation step.", (1, 256))
@@ -150,7 +150,7 @@ def functional_map(feat1, feat2, m1: MeshTensors, m2: MeshTensors, w_lap: float 
     return torch.linalg.solve(lhs, rhs[..., None])[..., 0]
 
 
-def soft_map(C, m1: MeshTensors, m2: MeshTensors, idx1, idx2, soft: str = "spectral", temperature: float = 0.05):
+def soft_map(C, m1: MeshTensors, m2: MeshTensors, idx1, idx2, soft: str = "softmax", temperature: float = 0.01):
     """Soft pull-back correspondence ``P`` (len(idx2) x len(idx1)): row j on shape 2 is a distribution on shape 1.
 
     ``spectral`` follows paper eqs. 12-13: ``Q = (Phi2 C) Phi1^T`` (the delta at j
@@ -173,8 +173,8 @@ def distortion_loss(P, g1, g2) -> torch.Tensor:
     return ((P @ g1 @ P.T - g2) ** 2).mean()
 
 
-def pair_loss(feat1, feat2, m1: MeshTensors, m2: MeshTensors, idx1, idx2, w_lap=1e-2, soft="spectral",
-              temperature=0.05) -> torch.Tensor:
+def pair_loss(feat1, feat2, m1: MeshTensors, m2: MeshTensors, idx1, idx2, w_lap=1e-2, soft="softmax",
+              temperature=0.01) -> torch.Tensor:
     """Symmetric unsupervised loss of one pair (both map directions averaged).
 
     Parameters
