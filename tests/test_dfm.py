@@ -11,7 +11,7 @@ from napari_mumatch.engine.cache import Cache  # noqa: E402
 from napari_mumatch.engine.config import Config  # noqa: E402
 from napari_mumatch.engine.dfm import (  # noqa: E402
     DFMConfig, DFMModel, DescriptorNet, MeshTensors, descriptor_settings, functional_map, load_model, pair_loss,
-    save_model, soft_map,
+    save_model, soft_map, structure_loss,
 )
 from napari_mumatch.engine.dfm_train import train, training_pairs  # noqa: E402
 from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
@@ -50,6 +50,22 @@ def test_soft_map_is_a_distribution_and_identity_is_sharp(shapes):
         assert (P.argmax(1).numpy() == np.arange(len(idx))).mean() > 0.9
 
 
+def test_structure_loss_zero_for_orthogonal_inverse_pair():
+    rng = np.random.default_rng(0)
+    q = torch.as_tensor(np.linalg.qr(rng.normal(size=(8, 8)))[0])
+    assert float(structure_loss(q, q.T)) < 1e-20
+    assert float(structure_loss(2 * q, q.T)) > 1.0
+
+
+def test_ridge_zero_is_eq5_and_ridge_shrinks_the_map(shapes):
+    a, b = shapes[:2]
+    m1, m2 = (MeshTensors.from_prepared(p, 12, torch.float64) for p in (a, b))
+    x1, x2 = torch.as_tensor(a.descriptors), torch.as_tensor(b.descriptors)
+    c0 = functional_map(x1, x2, m1, m2, 1e-2, 0.0)
+    c1 = functional_map(x1, x2, m1, m2, 1e-2, 1e-1)
+    assert float((c1**2).sum()) < float((c0**2).sum())
+
+
 def test_loss_lower_for_identity_than_for_scrambled_descriptors(shapes):
     a = shapes[0]
     m = MeshTensors.from_prepared(a, 20, torch.float64)
@@ -75,7 +91,7 @@ def test_loss_gradient_matches_finite_differences(shapes):
     s2 = (1 + 0.1 * torch.rand(16, dtype=torch.float64)).requires_grad_(True)
     for soft in ("spectral", "softmax"):
         def f(u, v):
-            return pair_loss(net(x1 * u), net(x2 * v), m1, m2, i1, i2, 1e-2, soft, 0.1)
+            return pair_loss(net(x1 * u), net(x2 * v), m1, m2, i1, i2, 1e-2, soft, 0.1, 1.0, 1.0, 1e-3)
 
         assert torch.autograd.gradcheck(f, (s1, s2), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
     loss = pair_loss(net(x1), net(x2), m1, m2, i1, i2)

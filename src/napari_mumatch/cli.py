@@ -142,6 +142,32 @@ def cmd_prepare(args):
     return 0
 
 
+def cmd_match(args):
+    from .engine.workflows import match_files
+
+    cfg = _config(args)
+    if args.no_pmf:
+        cfg = cfg.replace("match", pmf=False)
+    if args.reflection:
+        cfg = cfg.replace("match", reflection=args.reflection)
+    descriptors = None
+    if args.dfm:
+        from .engine.dfm import load_for_config
+
+        descriptors = load_for_config(args.dfm, cfg)
+    t0 = time.perf_counter()
+
+    def warn(msg):
+        print(f"mumatch: warning: {msg}", file=sys.stderr)
+
+    corr = match_files(args.source, args.target, args.output, cfg, force=args.force, descriptors=descriptors, warn=warn)
+    refl = "mirror image (reflected)" if corr.reflected else "no reflection"
+    say(args, f"{Path(args.source).name} -> {Path(args.target).name}: {len(corr.input_map)} rows -> {args.output} "
+              f"in {time.perf_counter() - t0:.2f} s; {refl}; distortion {corr.distortion:.4f}"
+              f"{'; bijective' if corr.bijective else ''}")
+    return 0
+
+
 def cmd_sample(args):
     from .engine.atomic import check_writable
     from .engine.samples import cell_volume, limb_bud_volume
@@ -217,6 +243,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vertices", type=int, metavar="N", help="vertices after resampling (default 2000)")
     common(s)
     s.set_defaults(func=cmd_prepare)
+
+    s = sub.add_parser(
+        "match", help="dense correspondence between two meshes, as CSV",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Match SOURCE to TARGET (both prepared on the fly, cached) and write one CSV row per vertex of\n"
+        "SOURCE as read from its file:\n\n"
+        "  source_vertex      0-based index of the vertex in SOURCE's own vertex order\n"
+        "  target_vertex      0-based index of its corresponding vertex in TARGET's own vertex order\n"
+        "  source_x,y,z       the source vertex's coordinates, in SOURCE's frame and units\n"
+        "  target_x,y,z       the target vertex's coordinates, in TARGET's frame and units\n\n"
+        "The pipeline: functional map (eq. 5) with Laplacian commutativity and orientation term, geodesic-kernel\n"
+        "refinement (eqs. 6-11), rigid-alignment starts, ZoomOut, product manifold filter; mirror images are\n"
+        "detected (--reflection auto) by comparing the distortion of both hypotheses.")
+    s.add_argument("source", metavar="SOURCE", help="source mesh file")
+    s.add_argument("target", metavar="TARGET", help="target mesh file")
+    s.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="output CSV (refused if it exists, unless --force)")
+    s.add_argument("--vertices", type=int, metavar="N", help="resample both meshes to N vertices (default 2000)")
+    s.add_argument("--no-pmf", action="store_true", help="skip the product manifold filter (faster, not bijective)")
+    s.add_argument("--reflection", choices=["auto", "never", "always"], help="mirror-image handling (default auto)")
+    s.add_argument("--dfm", metavar="MODEL.pt", help="a deep functional maps model from 'mumatch train'")
+    common(s)
+    s.set_defaults(func=cmd_match)
 
     s = sub.add_parser("config", help="print or check the configuration",
                        description="Print the configuration as commented YAML (defaults, or a file's values merged in).")

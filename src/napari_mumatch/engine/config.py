@@ -88,18 +88,22 @@ class MatchConfig:
     zoomout_step: int = param(1, "ZoomOut increment of the basis size per iteration.", (1, 50))
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))
     w_lap: float = param(0.01, "Weight of Laplacian commutativity in eq. 5.", (0.0, None))
-    w_orient: float = param(0.0, "Weight of the orientation term (Ren et al. 2018) in eq. 5; 0 = off.", (0.0, None))
+    w_orient: float = param(1.0, "Weight of the orientation term (Ren et al. 2018) in eq. 5; 0 = off.", (0.0, None))
     kernel_refine: bool = param(True, "Refine the functional map with the geodesic kernels of eqs. 6-11.")
-    kernel_starts: int = param(3, "Eigenfunction signs flipped among the first ones to seed eq. 11 (2^n starts).",
+    kernel_starts: int = param(0, "Eigenfunction signs flipped among the first ones to seed eq. 11 (2^n starts).",
                                (0, 6))
+    rigid_starts: bool = param(True, "Also start from rigid alignments (principal axes + ICP, both hands); every "
+                               "start is refined and the one with the lowest distortion wins.")
+    zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
+                                 "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(True, "Product manifold filter (section 3.2.3): a bijective, continuous map.")
-    pmf_iterations: int = param(3, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
+    pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
                              (0.01, 2.0))
-    pmf_samples: int = param(0, "Correspondences used by the filter's kernels (0 = all; fewer is faster).", (0, None))
+    pmf_samples: int = param(500, "Correspondences used by the filter's kernels (0 = all; fewer is faster).", (0, None))
     reflection: str = param("auto", "Match the target as a mirror image: auto (decide by distortion), never, always.",
                             choices=("auto", "never", "always"))
-    reflection_margin: float = param(1.0, "auto: a mirror-image map must have distortion below this factor times "
+    reflection_margin: float = param(0.9, "auto: a mirror-image map must have distortion below this factor times "
                                      "the direct map's to be chosen.", (0.1, 10.0))
     distortion_samples: int = param(4000, "Vertex pairs sampled to measure distortion (eq. 19).", (100, None))
     seed: int = param(0, "Random seed for sampled quantities.", (0, None))

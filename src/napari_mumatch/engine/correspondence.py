@@ -80,14 +80,23 @@ class Correspondence:
                    extra["reflection_scores"], extra["timings"])
 
 
-def input_resolution_map(p2p: np.ndarray, source_provenance, target_provenance) -> np.ndarray:
+def input_resolution_map(p2p, source_provenance, target_provenance, target_resampled=None, target_input=None):
     """Lift a resampled point map to the input files' vertices.
 
-    Every source input vertex goes to its nearest resampled source vertex, through the
-    map to a resampled target vertex, and then to the nearest vertex of the target file.
+    Each source input vertex lies on a resampled source triangle (barycentric
+    weights from the provenance); its three corners are sent through the map and
+    the weighted average of their images on the resampled target is snapped to the
+    nearest vertex of the target file. Without the target's coordinates, the nearest
+    resampled source vertex is used instead and its image's nearest input vertex.
     """
-    resampled_source = source_provenance.resampled_vertex
-    return np.asarray(target_provenance.input_vertex)[np.asarray(p2p)[resampled_source]].astype(np.int64)
+    p2p = np.asarray(p2p)
+    if target_resampled is None or target_input is None:
+        return np.asarray(target_provenance.input_vertex)[p2p[source_provenance.resampled_vertex]].astype(np.int64)
+    from scipy.spatial import cKDTree
+
+    tri = np.asarray(source_provenance.resampled_triangles)[source_provenance.resampled_face]  # (n_in, 3)
+    points = np.einsum("ij,ijk->ik", source_provenance.resampled_bary, np.asarray(target_resampled)[p2p[tri]])
+    return cKDTree(np.asarray(target_input)).query(points)[1].astype(np.int64)
 
 
 def format_csv(input_map: np.ndarray, source_vertices: np.ndarray, target_vertices: np.ndarray) -> str:

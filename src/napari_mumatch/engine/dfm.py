@@ -45,6 +45,10 @@ class DFMConfig:
     soft: str = param("softmax", "Soft correspondence: spectral (paper eqs. 12-13, squared and row-normalised) "
                       "or softmax (of spectral embedding distances).", choices=("spectral", "softmax"))
     temperature: float = param(0.01, "Softmax temperature, relative to k (soft: softmax only).", (1e-4, 10.0))
+    ridge: float = param(1e-3, "Extra ridge ||C||^2 in the loss's eq. 5 (keeps nearly singular systems stable).",
+                         (0.0, 1.0))
+    w_bij: float = param(1.0, "Weight of the bijectivity penalty ||C12 C21 - I||^2 / k in the loss.", (0.0, 1e3))
+    w_orth: float = param(1.0, "Weight of the orthogonality penalty ||C^T C - I||^2 / k in the loss.", (0.0, 1e3))
     n_samples: int = param(500, "Vertices sampled per shape and step for the geodesic loss (bounds memory).", (8, 20000))
     pairs: str = param("all", "Training pairs: all, or random:K (K random pairs).")
     batch_pairs: int = param(4, "Pairs per optimisation step.", (1, 256))
@@ -130,12 +134,15 @@ class MeshTensors:
                    / prepared.mean_geodesic, float(prepared.mass.sum()))
 
 
-def functional_map(feat1, feat2, m1: MeshTensors, m2: MeshTensors, w_lap: float = 1e-2) -> torch.Tensor:
+def functional_map(feat1, feat2, m1: MeshTensors, m2: MeshTensors, w_lap: float = 1e-2,
+                   ridge: float = 0.0) -> torch.Tensor:
     """Differentiable eq. 5: ``C`` (k x k) mapping coefficients on shape 1 to shape 2.
 
     Same energy as :func:`.functional_map.fmap_least_squares` (descriptors scaled
     to unit ``L2(M)`` norm, descriptor term divided by ``||A||_F^2``, eigenvalue
-    differences divided by the largest eigenvalue), one ridge system per row.
+    differences divided by the largest eigenvalue), one ridge system per row, plus
+    ``ridge ||C||^2`` (0 = eq. 5 exactly; training uses a little, because the
+    systems are nearly singular where eigenvalues nearly coincide and C then explodes).
     """
     def coefs(f, m):
         f = f / torch.sqrt((m.mass[:, None] * f * f).sum(0)).clamp_min(1e-12)
@@ -145,7 +152,7 @@ def functional_map(feat1, feat2, m1: MeshTensors, m2: MeshTensors, w_lap: float 
     scale = 1.0 / (a * a).sum().clamp_min(1e-12)
     ev1, ev2 = m1.evals, m2.evals
     pen = w_lap * ((ev2[:, None] - ev1[None, :]) / torch.maximum(ev1.max(), ev2.max()).clamp_min(1e-12)) ** 2
-    lhs = scale * (a @ a.T)[None] + torch.diag_embed(pen)  # (k, k, k): the system of row i
+    lhs = scale * (a @ a.T)[None] + torch.diag_embed(pen + ridge)  # (k, k, k): the system of row i
     rhs = scale * (b @ a.T)  # (k, k): right-hand side of row i
     return torch.linalg.solve(lhs, rhs[..., None])[..., 0]
 
@@ -173,9 +180,18 @@ def distortion_loss(P, g1, g2) -> torch.Tensor:
     return ((P @ g1 @ P.T - g2) ** 2).mean()
 
 
+def structure_loss(c12, c21, w_bij: float = 1.0, w_orth: float = 1.0) -> torch.Tensor:
+    """Smooth penalties on the two maps of a pair (Roufosse et al. 2019): bijectivity and orthogonality, / k."""
+    eye = torch.eye(c12.shape[0], dtype=c12.dtype)
+    sq = lambda m: ((m - eye) ** 2).sum()  # noqa: E731
+    bij = sq(c12 @ c21) + sq(c21 @ c12)
+    orth = sq(c12.T @ c12) + sq(c21.T @ c21)
+    return (w_bij * bij + w_orth * orth) / (2 * c12.shape[0])
+
+
 def pair_loss(feat1, feat2, m1: MeshTensors, m2: MeshTensors, idx1, idx2, w_lap=1e-2, soft="softmax",
-              temperature=0.01) -> torch.Tensor:
-    """Symmetric unsupervised loss of one pair (both map directions averaged).
+              temperature=0.01, w_bij=0.0, w_orth=0.0, ridge=0.0) -> torch.Tensor:
+    """Unsupervised loss of one pair: geodesic distortion of both soft maps (averaged) + :func:`structure_loss`.
 
     Parameters
     ----------
@@ -185,11 +201,14 @@ def pair_loss(feat1, feat2, m1: MeshTensors, m2: MeshTensors, idx1, idx2, w_lap=
     """
     g1 = torch.as_tensor(m1.geodesics[np.ix_(idx1, idx1)], dtype=feat1.dtype)
     g2 = torch.as_tensor(m2.geodesics[np.ix_(idx2, idx2)], dtype=feat1.dtype)
-    c12 = functional_map(feat1, feat2, m1, m2, w_lap)
-    c21 = functional_map(feat2, feat1, m2, m1, w_lap)
+    c12 = functional_map(feat1, feat2, m1, m2, w_lap, ridge)
+    c21 = functional_map(feat2, feat1, m2, m1, w_lap, ridge)
     p21 = soft_map(c12, m1, m2, idx1, idx2, soft, temperature)  # rows on 2, distributions on 1
     p12 = soft_map(c21, m2, m1, idx2, idx1, soft, temperature)
-    return 0.5 * (distortion_loss(p21, g1, g2) + distortion_loss(p12, g2, g1))
+    loss = 0.5 * (distortion_loss(p21, g1, g2) + distortion_loss(p12, g2, g1))
+    if w_bij or w_orth:
+        loss = loss + structure_loss(c12, c21, w_bij, w_orth)
+    return loss
 
 
 # --------------------------------------------------------------------------- model

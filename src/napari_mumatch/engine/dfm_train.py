@@ -82,7 +82,8 @@ def _batch_loss(net, tensors, pairs, samples, cfg):
     total = 0.0
     for (i, j), (s1, s2) in zip(pairs, samples):
         f1, f2 = net(tensors[i].desc), net(tensors[j].desc)
-        total = total + pair_loss(f1, f2, tensors[i], tensors[j], s1, s2, cfg.w_lap, cfg.soft, cfg.temperature)
+        total = total + pair_loss(f1, f2, tensors[i], tensors[j], s1, s2, cfg.w_lap, cfg.soft, cfg.temperature,
+                                   cfg.w_bij, cfg.w_orth, cfg.ridge)
     return total / len(pairs)
 
 

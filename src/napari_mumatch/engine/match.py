@@ -24,6 +24,7 @@ from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
 from .mesh import boundary_edges
 from .prepare import PreparedMesh
+from .rigid import rigid_starts
 
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
 
@@ -33,13 +34,18 @@ class _Shape:
 
     def __init__(self, p: PreparedMesh, desc: np.ndarray):
         self.p, self.desc = p, desc
-        self._jmats, self._ops = {}, {}
+        self._jmats, self._ops, self._samples = {}, {}, {}
 
     def jmats(self, k: int, k_max: int):
         if (k, k_max) not in self._jmats:
             kern = fm.spectral_kernels(self.p.geodesics, self.p.evecs, self.p.mass, k_max=k_max, mu=self.p.mean_geodesic)
             self._jmats[(k, k_max)] = fm.reduced_kernels(kern, k)
         return self._jmats[(k, k_max)]
+
+    def samples(self, n: int):
+        if n not in self._samples:
+            self._samples[n] = rf.farthest_point_sampling(self.p.geodesics, n)
+        return self._samples[n]
 
     def orient_ops(self, k: int):
         if k not in self._ops:
@@ -68,31 +74,81 @@ def _check_pair(source: PreparedMesh, target: PreparedMesh, mc) -> list[str]:
     return warnings
 
 
-def _hypothesis(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
-    """One orientation hypothesis; returns (C, p2p_21, distortion)."""
+def _zoomout(s1: _Shape, s2: _Shape, C, mc, timings):
+    t0 = time.perf_counter()
+    sub = None
+    if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
+        sub = (s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples))
+    C, p2p = rf.zoomout(C, s1.p.evecs, s2.p.evecs, s2.p.mass, mc.k_max, mc.zoomout_step, subsample=sub, return_all=True)
+    timings["zoomout"] = timings.get("zoomout", 0) + time.perf_counter() - t0
+    return C, p2p
+
+
+def _distortion(p2p, p1, p2, mc):
+    return rf.map_distortion(p2p, p1.geodesics, p2.geodesics, n_samples=mc.distortion_samples, seed=mc.seed,
+                             scale1=p1.mean_geodesic, scale2=p2.mean_geodesic)
+
+
+def map_reverses_orientation(p2p_21, vertices1, faces1, vertices2, faces2) -> bool:
+    """True when a point map (shape 2 -> 1) turns most triangles inside out.
+
+    Each triangle of shape 2 is carried by the map onto shape 1; its image's normal
+    is compared with shape 1's vertex normal there. An orientation-reversing map (the
+    right answer for a mirror image) flips most of them. The label of the start a map
+    came from is not trusted: refinement can land on either hand.
+    """
+    import igl
+
+    n1 = igl.per_vertex_normals(np.ascontiguousarray(vertices1, float), np.ascontiguousarray(faces1, np.int64))
+    img = np.asarray(vertices1)[np.asarray(p2p_21)[faces2]]  # (F2, 3, 3)
+    normal = np.cross(img[:, 1] - img[:, 0], img[:, 2] - img[:, 0])
+    ref = n1[np.asarray(p2p_21)[faces2]].sum(axis=1)
+    dots = np.einsum("ij,ij->i", normal, ref)
+    return bool(np.sum(dots < 0) > np.sum(dots > 0))
+
+
+def _intrinsic_start(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
+    """Eq. 5 (orientation-aware for ``sign``), then the kernel refinement of eq. 11."""
     p1, p2 = s1.p, s2.p
     t0 = time.perf_counter()
     ops = (s1.orient_ops(mc.k), s2.orient_ops(mc.k)) if mc.w_orient > 0 else None
     C = fm.fmap_least_squares(s1.desc, s2.desc, p1.evecs, p2.evecs, p1.mass, p2.mass, p1.evals, p2.evals, mc.k,
                               w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops)
-    if sign < 0 and mc.w_orient == 0:
-        # Without the orientation term eq. 5 cannot see a reflection; seed the
-        # mirror hypothesis by flipping the signs of the antisymmetric part instead.
-        C = C * np.where(np.arange(mc.k) % 2 == 1, -1.0, 1.0)[:, None]
     timings["fmap"] = timings.get("fmap", 0) + time.perf_counter() - t0
     if mc.kernel_refine:
         t0 = time.perf_counter()
         j1, j2 = s1.jmats(mc.k, mc.k_max), s2.jmats(mc.k, mc.k_max)
         starts = fm.sign_flip_starts(C, mc.kernel_starts) if mc.kernel_starts else [C]
-        cands = [fm.refine_fmap_kernels(c, j1, j2, return_energy=True) for c in starts]
-        C = min(cands, key=lambda ce: ce[1])[0]
+        C = min((fm.refine_fmap_kernels(c, j1, j2, return_energy=True) for c in starts), key=lambda ce: ce[1])[0]
         timings["kernel_refine"] = timings.get("kernel_refine", 0) + time.perf_counter() - t0
-    t0 = time.perf_counter()
-    C, p2p = rf.zoomout(C, p1.evecs, p2.evecs, p2.mass, mc.k_max, mc.zoomout_step, return_all=True)
-    timings["zoomout"] = timings.get("zoomout", 0) + time.perf_counter() - t0
-    dist = rf.map_distortion(p2p, p1.geodesics, p2.geodesics, n_samples=mc.distortion_samples, seed=mc.seed,
-                             scale1=p1.mean_geodesic, scale2=p2.mean_geodesic)
-    return C, p2p, dist
+    return C
+
+
+def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
+    """Every start the configuration allows, each refined by ZoomOut: (name, reflected, C, p2p, distortion)."""
+    hands = {"never": [False], "always": [True], "auto": [False, True]}[mc.reflection]
+    starts = []
+    for reflected in hands:
+        if mc.w_orient > 0 or not reflected:  # without the orientation term eq. 5 has no handedness
+            starts.append((f"spectral-{'mirror' if reflected else 'direct'}", reflected,
+                           _intrinsic_start(s1, s2, mc, -1 if reflected else 1, timings)))
+    if mc.rigid_starts:
+        t0 = time.perf_counter()
+        for p2p0, reflected, _ in rigid_starts(s1.p.vertices, s2.p.vertices):
+            if reflected in hands:
+                C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
+                starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
+        timings["rigid"] = time.perf_counter() - t0
+    out = []
+    for name, _, C0 in starts:
+        C, p2p = _zoomout(s1, s2, C0, mc, timings)
+        reflected = map_reverses_orientation(p2p, s1.p.vertices, s1.p.faces, s2.p.vertices, s2.p.faces)
+        if reflected in hands:
+            out.append((name, reflected, C, p2p, _distortion(p2p, s1.p, s2.p, mc)))
+    if not out:
+        raise MumatchError(f"{s2.p.name} -> {s1.p.name}: no start gave a map of the requested handedness "
+                           f"(reflection={mc.reflection}); try --reflection auto.")
+    return out
 
 
 def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = None, descriptors=None,
@@ -113,21 +169,32 @@ def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = No
     -------
     Correspondence
     """
-    config = config or Config()
+    from threadpoolctl import threadpool_limits
+
+    # One BLAS thread: the many small products below run several times slower with
+    # OpenBLAS threads on small machines (measured: 5x on 2 cores).
+    with threadpool_limits(1, user_api="blas"):
+        return _match(source, target, config or Config(), descriptors, warn)
+
+
+def _match(source, target, config, descriptors, warn):
     mc = config.match
     for w in _check_pair(source, target, mc):
         (warn or (lambda m: None))(w)
     describe = descriptors or (lambda p: p.descriptors)
     s1, s2 = _Shape(target, describe(target)), _Shape(source, describe(source))
     timings: dict[str, float] = {}
-    signs = {"never": [1], "always": [-1], "auto": [1, -1]}[mc.reflection]
-    hyps = {s: _hypothesis(s1, s2, mc, s, timings) for s in signs}
-    scores = {("mirror" if s < 0 else "direct"): float(h[2]) for s, h in hyps.items()}
-    if len(hyps) == 2 and hyps[-1][2] < mc.reflection_margin * hyps[1][2]:
-        sign = -1
+    cands = _candidates(s1, s2, mc, timings)
+    best = {}
+    for c in cands:
+        if c[1] not in best or c[4] < best[c[1]][4]:
+            best[c[1]] = c
+    scores = {c[0]: float(c[4]) for c in cands}
+    if True in best and False in best:
+        chosen = best[True] if best[True][4] < mc.reflection_margin * best[False][4] else best[False]
     else:
-        sign = signs[0]
-    C, p2p, dist = hyps[sign]
+        chosen = next(iter(best.values()))
+    _, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
         t0 = time.perf_counter()
@@ -145,6 +212,6 @@ def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = No
     return Correspondence(
         source_name=source.name, target_name=target.name, p2p=np.asarray(p2p, np.int64),
         p2p_inverse=np.asarray(inverse, np.int64), fmap=C,
-        input_map=input_resolution_map(p2p, source.provenance, target.provenance),
-        reflected=sign < 0, distortion=float(dist), bijective=bijective, reflection_scores=scores, timings=timings,
+        input_map=input_resolution_map(p2p, source.provenance, target.provenance, target.vertices, target.input_vertices),
+        reflected=bool(reflected), distortion=float(dist), bijective=bijective, reflection_scores=scores, timings=timings,
     )

@@ -60,6 +60,7 @@ class PreparedMesh:
     descriptors: np.ndarray
     provenance: Provenance
     n_input_vertices: int
+    input_vertices: np.ndarray | None = None
     report: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     from_cache: bool = False
@@ -86,6 +87,8 @@ class PreparedMesh:
         }
         if self.geodesics is not None:
             arrays["geodesics"] = self.geodesics
+        if self.input_vertices is not None:
+            arrays["input_vertices"] = self.input_vertices
         arrays.update({f"prov_{k}": v for k, v in self.provenance.to_arrays().items()})
         return arrays
 
@@ -96,6 +99,7 @@ class PreparedMesh:
             name=name, vertices=a["vertices"], faces=a["faces"], mass=a["mass"], evals=a["evals"],
             evecs=a["evecs"], geodesics=a.get("geodesics"), mean_geodesic=float(a["mean_geodesic"]),
             descriptors=a["descriptors"], provenance=prov, n_input_vertices=int(a["n_input_vertices"]),
+            input_vertices=a.get("input_vertices"),
             report=json.loads(str(a["report"])), timings=json.loads(str(a["timings"])), from_cache=from_cache,
         )
 
@@ -194,6 +198,7 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     return PreparedMesh(
         name=mesh.name, vertices=v, faces=f, mass=mass, evals=evals, evecs=evecs, geodesics=G,
         mean_geodesic=float(mu), descriptors=desc, provenance=prov, n_input_vertices=mesh.n_vertices,
+        input_vertices=mesh.vertices,
         report=report, timings=timings,
     )
 

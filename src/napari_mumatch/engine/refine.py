@@ -17,6 +17,7 @@ manifold filter (eq. 16, Vestner et al. 2017) and a geodesic distortion measure
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
@@ -172,10 +173,17 @@ def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, re
     if subsample is not None:
         ph1, ph2, m2 = evecs1[subsample[0]], evecs2[subsample[1]], None
     k = C.shape[0]
+    if m2 is None:
+        # Least squares on the first k columns for every k from one QR of all k_max
+        # columns (the QR of a column prefix is the prefix of the QR): no lstsq per step.
+        q, r = np.linalg.qr(ph2[:, :k_max])
     while k < k_max:
         p2p = pointmap_from_fmap(C, ph1, ph2)
         k = min(k + step, k_max)
-        C = fmap_from_pointmap(p2p, ph1[:, :k], ph2[:, :k], m2)
+        if m2 is None:
+            C = scipy.linalg.solve_triangular(r[:k, :k], q[:, :k].T @ ph1[p2p, :k])
+        else:
+            C = fmap_from_pointmap(p2p, ph1[:, :k], ph2[:, :k], m2)
     if return_all:
         return C, pointmap_from_fmap(C, evecs1, evecs2)
     return C

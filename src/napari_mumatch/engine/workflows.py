@@ -80,3 +80,28 @@ def groom_to_folder(labels_file, output, config: Config | None = None, spacing=N
     written = [write_mesh(dst, mesh) for dst, mesh in meshes]
     write_csv(out / "objects.csv", table, OBJECT_COLUMNS)
     return table, written
+
+
+def match_files(source, target, output, config: Config | None = None, force: bool = False, descriptors=None,
+                warn=None):
+    """Prepare two mesh files (cached), match them and write the correspondence CSV atomically.
+
+    Returns the :class:`~.correspondence.Correspondence`.
+    """
+    from .cache import Cache
+    from .correspondence import write_csv
+    from .match import match
+    from .mesh_io import read_mesh
+    from .prepare import prepare
+
+    config = config or Config()
+    output = check_writable(output, force)
+    if output.suffix.lower() != ".csv":
+        raise MumatchError(f"{output}: the correspondence output must be a .csv file.")
+    cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
+    src_mesh, tgt_mesh = read_mesh(source), read_mesh(target)
+    ps = prepare(src_mesh, config, cache=cache)
+    pt = prepare(tgt_mesh, config, cache=cache)
+    corr = match(ps, pt, config, descriptors=descriptors, warn=warn)
+    write_csv(output, corr.input_map, src_mesh.vertices, tgt_mesh.vertices)
+    return corr

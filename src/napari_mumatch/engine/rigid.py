@@ -1,0 +1,77 @@
+"""Extrinsic starting maps: principal-axis alignments refined by rigid ICP.
+
+Intrinsic descriptors cannot tell a shape from its mirror image, and eq. 5 can
+start far from the right map on shapes with few distinctive features (tooth
+crowns). When the objects' poses are comparable after centring and scaling, a
+rigid alignment is a good start: the 8 sign patterns of the principal axes (4
+rotations and 4 reflections) are each refined by ICP with the handedness fixed,
+and the best of each handedness is offered to the correspondence pipeline, which
+ranks all its candidates by geodesic distortion.
+
+This is a few lines of numpy/scipy rather than a library call because the
+handedness must stay fixed during ICP and both hands are needed; the generic ICP
+in :mod:`.internal` serves internal structures.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def _normalise(v):
+    c = v - v.mean(axis=0)
+    return c / np.sqrt((c**2).sum(axis=1).mean())
+
+
+def _procrustes(x, y, reflect: bool):
+    """Rotation (or rotation-reflection when ``reflect``) R minimising ||x R^T - y||."""
+    u, _, vt = np.linalg.svd(x.T @ y)
+    d = np.ones(3)
+    if (np.linalg.det(u @ vt) < 0) != reflect:
+        d[-1] = -1
+    return (u @ np.diag(d) @ vt).T
+
+
+def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1):
+    """Point maps ``p2p_21`` from rigid alignments of shape 2 onto shape 1.
+
+    Parameters
+    ----------
+    v1, v2 : (N1, 3), (N2, 3) arrays
+        Vertices of the two shapes (any frames, any sizes).
+    iterations : int
+        ICP iterations per start.
+    keep_per_hand : int
+        How many of the best starts to keep for each handedness.
+
+    Returns
+    -------
+    list of (p2p_21, reflected, residual)
+        ``p2p_21[i]`` is the vertex of shape 1 nearest to vertex ``i`` of shape 2 after
+        alignment; ``reflected`` says whether the alignment is a reflection.
+    """
+    a, b = _normalise(np.asarray(v1, float)), _normalise(np.asarray(v2, float))
+    ua = np.linalg.svd(a, full_matrices=False)[2].T
+    ub = np.linalg.svd(b, full_matrices=False)[2].T
+    tree = cKDTree(a)
+    results = []
+    for signs in itertools.product([1.0, -1.0], repeat=3):
+        R = ua @ np.diag(signs) @ ub.T  # maps b's principal frame onto a's
+        reflect = bool(np.linalg.det(R) < 0)
+        x = b @ R.T
+        for _ in range(iterations):
+            _, j = tree.query(x)
+            y = a[j]
+            mx, my = x.mean(axis=0), y.mean(axis=0)
+            Rk = _procrustes(x - mx, y - my, reflect=False)  # keep the handedness of the start
+            x = (x - mx) @ Rk.T + my
+        d, j = tree.query(x)
+        results.append((j.astype(np.int64), reflect, float(np.sqrt((d**2).mean()))))
+    out = []
+    for hand in (False, True):
+        same = sorted((r for r in results if r[1] == hand), key=lambda r: r[2])
+        out += same[:keep_per_hand]
+    return out
