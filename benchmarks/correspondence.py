@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 import itertools
 import tempfile
 import time
@@ -180,6 +181,8 @@ def bench_teeth(methods, max_pairs, cfgs, cache):
                     p2p, info = {"pyfm": run_pyfm, "icp": run_icp}[method](paths[a], paths[b], None)
                 errs.append(ev.errors(b, p2p[lm[a]], lm[b]))
                 rows.append(info)
+                print(f"  {label} {a}->{b} ({kind}): {100 * errs[-1].mean():.2f} in {info['match_s']:.2f} s"
+                      f"{' reflected' if info['reflected'] is True else ''}", file=sys.stderr, flush=True)
             out.append(summarise(label, errs, rows))
             print(table([out[-1]]), flush=True)
     return out
@@ -215,6 +218,7 @@ def main():
     ap.add_argument("--max-pairs", type=int, default=0)
     ap.add_argument("--methods", default="ours,pyfm,icp")
     ap.add_argument("--variants", action="store_true", help="also the ablation rows of our pipeline")
+    ap.add_argument("--only", default="", help="|-separated variant labels to keep (e.g. 'ours (full),ours, no PMF')")
     args = ap.parse_args()
     if not (args.teeth or args.faust):
         args.teeth = args.faust = True
@@ -223,6 +227,10 @@ def main():
     if args.variants:
         cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
         cfgs["ours, no kernel refinement"] = cfg.replace("match", kernel_refine=False)
+        cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
+    if args.only:
+        keep = set(args.only.split("|"))
+        cfgs = {k: v for k, v in cfgs.items() if k in keep}
     methods = args.methods.split(",")
     print(f"machine: {machine()}\n")
     with tempfile.TemporaryDirectory() as tmp:

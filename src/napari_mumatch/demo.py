@@ -1,14 +1,17 @@
 """``mumatch demo``: the main job on built-in sample data, headless.
 
 Generates the sample limb-bud label volume (two groups with a known shape
-difference, anisotropic voxels), grooms it into one surface per object and
-prepares every surface for matching, printing what each stage did.
+difference, anisotropic voxels), grooms it into one surface per object,
+prepares every surface, matches all of them to the first (CSV maps), and runs
+the Procrustes analysis (mean shape coloured by per-vertex standard deviation).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+
+import numpy as np
 from pathlib import Path
 
 from .engine.atomic import check_writable
@@ -62,5 +65,33 @@ def run_demo(output: str | Path = "mumatch-demo", force: bool = False, quiet: bo
     for p in prepared:
         say(f"   {p.name}: {p.n_vertices} vertices, area {p.area:.1f}, mean geodesic {p.mean_geodesic:.2f}, "
             f"lambda_1..3 = {', '.join(f'{x:.4f}' for x in p.evals[1:4])}")
+
+    from .engine.collection import match_collection
+    from .engine.correspondence import write_csv
+    from .engine.mesh import Mesh
+    from .engine.mesh_io import write_mesh
+
+    reference = prepared[0]
+    bar = tqdm(total=len(prepared) - 1, desc="matching", unit="pair", file=sys.stderr, leave=False, disable=quiet)
+    result = match_collection(reference, {p.name: p for p in prepared}, cfg,
+                              progress=lambda done, total, name: bar.update(1))
+    bar.close()
+    maps = out / "maps"
+    maps.mkdir(exist_ok=True)
+    ref_input = read_mesh(written[0])
+    for path, p in zip(written[1:], prepared[1:]):
+        corr = result.correspondences[p.name]
+        write_csv(maps / f"{reference.name}__{p.name}.csv", corr.input_map, ref_input.vertices, read_mesh(path).vertices)
+    say(f"4. matching: {len(result.correspondences)} surfaces matched to {reference.name}, maps in {maps} "
+        f"({time.perf_counter() - t0:.1f} s so far)")
+    for name, corr in result.correspondences.items():
+        say(f"   {name}: distortion {corr.distortion:.4f}, {'mirror image' if corr.reflected else 'no reflection'}")
+    mean = Mesh(result.mean, result.faces, {"std": result.std}, name="mean_shape")
+    write_mesh(out / "mean_shape.ply", mean)
+    groups = {f"limb_buds_label{k}": v["group"] for k, v in info.items() if isinstance(v, dict) and "group" in v}
+    say(f"5. Procrustes analysis: mean shape with per-vertex standard deviation (std, physical units) in "
+        f"{out / 'mean_shape.ply'}: median {np.median(result.std):.3f}, max {result.std.max():.3f}")
+    if groups:
+        say("   groups: " + ", ".join(f"{n}={groups.get(n, '?')}" for n in result.names))
     say(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
