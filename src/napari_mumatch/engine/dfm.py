@@ -52,7 +52,7 @@ class DFMConfig:
     n_samples: int = param(500, "Vertices sampled per shape and step for the geodesic loss (bounds memory).", (8, 20000))
     pairs: str = param("all", "Training pairs: all, or random:K (K random pairs).")
     batch_pairs: int = param(4, "Pairs per optimisation step.", (1, 256))
-    max_steps: int = param(1500, "Maximum optimisation steps.", (1, 10**7))
+    max_steps: int = param(1000, "Maximum optimisation steps.", (1, 10**7))
     lr: float = param(1e-3, "Adam learning rate.", (1e-7, 1.0))
     val_fraction: float = param(0.2, "Fraction of the meshes held out for validation (when there are >= 5).", (0.0, 0.9))
     n_val_pairs: int = param(20, "Validation pairs (at most).", (1, 10**5))

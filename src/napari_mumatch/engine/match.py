@@ -177,6 +177,37 @@ def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = No
         return _match(source, target, config or Config(), descriptors, warn)
 
 
+def extrinsic_residual(p2p_21, vertices1, vertices2, reflected: bool) -> float:
+    """RMS residual of the best similarity transform (of the given handedness) from shape 2
+    onto the images of its vertices on shape 1, both normalised to unit RMS radius."""
+    from .rigid import _normalise, _procrustes
+
+    x, y = _normalise(np.asarray(vertices2, float)), _normalise(np.asarray(vertices1, float)[p2p_21])
+    R = _procrustes(x, y, reflect=reflected)
+    return float(np.sqrt(((x @ R.T - y) ** 2).sum(axis=1).mean()))
+
+
+def _choose_hand(best: dict, source, target, mc):
+    """Pick the direct or the mirror-image map.
+
+    A clearly lower distortion decides. When the two are within ``reflection_margin``
+    (as for a near-symmetric object and its mirror, whose distortions are alike), the
+    extrinsic fit decides if it clearly differs (mirror-image organs align far better
+    with a reflection); otherwise the direct map is kept (a symmetric body matched
+    left to right is an orientation-reversing map with the same distortion).
+    """
+    if len(best) == 1:
+        return next(iter(best.values()))
+    direct, mirror = best[False], best[True]
+    if mirror[4] < mc.reflection_margin * direct[4]:
+        return mirror
+    if direct[4] < mc.reflection_margin * mirror[4]:
+        return direct
+    r_direct = extrinsic_residual(direct[3], target.vertices, source.vertices, False)
+    r_mirror = extrinsic_residual(mirror[3], target.vertices, source.vertices, True)
+    return mirror if r_mirror < mc.reflection_margin * r_direct else direct
+
+
 def _match(source, target, config, descriptors, warn):
     mc = config.match
     for w in _check_pair(source, target, mc):
@@ -190,10 +221,7 @@ def _match(source, target, config, descriptors, warn):
         if c[1] not in best or c[4] < best[c[1]][4]:
             best[c[1]] = c
     scores = {c[0]: float(c[4]) for c in cands}
-    if True in best and False in best:
-        chosen = best[True] if best[True][4] < mc.reflection_margin * best[False][4] else best[False]
-    else:
-        chosen = next(iter(best.values()))
+    chosen = _choose_hand(best, source, target, mc)
     _, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
