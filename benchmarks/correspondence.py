@@ -18,12 +18,11 @@ import sys
 import itertools
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from _common import SHARED, machine, need_shared, table
+from _common import machine, need_shared, table
 
 from napari_mumatch.engine.cache import Cache
 from napari_mumatch.engine.config import Config

@@ -9,7 +9,6 @@ resampled-mesh quality, and the peak memory of a 20,000-vertex preparation.
 from __future__ import annotations
 
 import argparse
-import resource
 import subprocess
 import sys
 import tempfile

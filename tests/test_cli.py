@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from napari_mumatch.cli import main
-from napari_mumatch.engine.mesh import Mesh
 from napari_mumatch.engine.mesh_io import read_mesh, write_mesh
 from napari_mumatch.engine.samples import ellipsoid_volume, sphere_mesh
 from napari_mumatch.engine.volumes import write_volume_tiff

@@ -179,3 +179,27 @@ def test_training_pairs():
     assert len(set(picked)) == 4 and all(i < j for i, j in picked)
     with pytest.raises(MumatchError, match="random:K"):
         training_pairs(5, "some", rng)
+
+
+def test_cli_train_then_match_with_model(tmp_path):
+    from napari_mumatch.cli import main
+    from napari_mumatch.engine.mesh_io import write_mesh
+    from napari_mumatch.engine.samples import ellipsoid_mesh
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    for i, axes in enumerate([(1.0, 0.7, 0.5), (1.1, 0.7, 0.45), (0.95, 0.75, 0.5)]):
+        write_mesh(folder / f"e{i}.ply", ellipsoid_mesh(axes, subdivisions=3))
+    cfg = tmp_path / "c.yml"
+    cfg.write_text("resample:\n  n_vertices: 300\nspectral:\n  n_eigen: 40\ndescriptors:\n  n_eigen: 40\n  n_hks: 8\n"
+                   "  n_wks: 8\nmatch:\n  k_max: 30\ndfm:\n  k: 20\n  n_samples: 100\n  val_every: 5\n")
+    common = ["--config", str(cfg), "--cache-dir", str(tmp_path / "c"), "-q"]
+    assert main(["train", str(folder), "-o", str(tmp_path / "m.pt"), "--epochs", "10", *common]) == 0
+    assert (tmp_path / "m.pt").exists()
+    assert main(["match", str(folder / "e0.ply"), str(folder / "e1.ply"), "-o", str(tmp_path / "a.csv"),
+                 "--dfm", str(tmp_path / "m.pt"), *common]) == 0
+    # a model trained with other descriptor settings is refused with a clear message
+    other = tmp_path / "o.yml"
+    other.write_text(cfg.read_text().replace("n_hks: 8", "n_hks: 10"))
+    assert main(["match", str(folder / "e0.ply"), str(folder / "e1.ply"), "-o", str(tmp_path / "b.csv"),
+                 "--dfm", str(tmp_path / "m.pt"), "--config", str(other), "--cache-dir", str(tmp_path / "c")]) == 2

@@ -168,6 +168,53 @@ def cmd_match(args):
     return 0
 
 
+def cmd_train(args):
+    """Train deep functional maps (unsupervised) on a folder of meshes."""
+    from .engine.atomic import check_writable
+    from .engine.cache import Cache
+    from .engine.mesh_io import READ_SUFFIXES, read_mesh
+    from .engine.prepare import prepare
+
+    try:
+        from .engine.dfm import descriptor_settings
+        from .engine.dfm_train import train
+    except ImportError:
+        raise MumatchError("training needs torch: pip install torch==2.13.0 (CPU), or the 'dfm' extra.") from None
+    cfg = _config(args)
+    if args.epochs is not None:
+        cfg = cfg.replace("dfm", max_steps=args.epochs)
+    if args.pairs:
+        cfg = cfg.replace("dfm", pairs=args.pairs)
+    if args.val is not None:
+        cfg = cfg.replace("dfm", val_fraction=args.val)
+    out = check_writable(args.output, args.force)
+    paths = sorted(p for p in Path(args.folder).iterdir() if p.suffix.lower() in READ_SUFFIXES)
+    if len(paths) < 2:
+        raise MumatchError(f"{args.folder}: training needs at least two mesh files ({', '.join(READ_SUFFIXES)}).")
+    cache = Cache(cfg.cache.folder or None, enabled=cfg.cache.enabled)
+    bar = Progress(len(paths), "preparing", args.quiet, unit="mesh")
+    meshes = []
+    for p in paths:
+        meshes.append(prepare(read_mesh(p), cfg, cache=cache))
+        bar.update(1)
+    bar.close()
+    bar = Progress(cfg.dfm.max_steps, "training", args.quiet, unit="step")
+    last = [0]
+
+    def progress(info):
+        bar.update(info["step"] - last[0], postfix=f"loss {info['loss']:.4f}" +
+                   (f", val {info['best_val']:.4f}" if "best_val" in info else ""))
+        last[0] = info["step"]
+
+    try:
+        result = train(meshes, cfg.dfm, descriptor_settings(cfg), progress=progress, save_path=out)
+    finally:
+        bar.close()
+    say(args, f"trained on {len(meshes)} meshes in {result.seconds:.0f} s ({result.steps} steps, best validation "
+              f"loss {result.best_val:.4f} at step {result.best_step}) -> {out}")
+    return 0
+
+
 def cmd_sample(args):
     from .engine.atomic import check_writable
     from .engine.samples import cell_volume, limb_bud_volume
@@ -265,6 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dfm", metavar="MODEL.pt", help="a deep functional maps model from 'mumatch train'")
     common(s)
     s.set_defaults(func=cmd_match)
+
+    s = sub.add_parser("train", help="train deep functional maps on a collection (unsupervised, torch)",
+                       description=cmd_train.__doc__ + " Ctrl-C stops and keeps the best model so far.")
+    s.add_argument("folder", metavar="DIR", help="folder of mesh files")
+    s.add_argument("-o", "--output", required=True, metavar="MODEL.pt", help="model file to write")
+    s.add_argument("--epochs", type=int, metavar="E", help="optimisation steps (default dfm.max_steps = 1000)")
+    s.add_argument("--pairs", metavar="all|random:K", help="training pairs (default all)")
+    s.add_argument("--val", type=float, metavar="FRACTION", help="fraction of meshes held out for validation (default 0.2)")
+    s.add_argument("--vertices", type=int, metavar="N", help="vertices after resampling (default 2000)")
+    common(s)
+    s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("config", help="print or check the configuration",
                        description="Print the configuration as commented YAML (defaults, or a file's values merged in).")

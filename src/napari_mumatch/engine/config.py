@@ -110,6 +110,43 @@ class MatchConfig:
 
 
 @dataclass
+class DFMConfig:
+    """Deep functional maps: network, loss and training."""
+
+    n_layers: int = param(7, "Layers of the residual network (the paper uses 7).", (1, 50))
+    d_out: int = param(0, "Number of learned descriptors (0 = as many as the input).", (0, 2000))
+    k: int = param(30, "Spectral size of the functional maps in the training loss.", (2, 500))
+    w_lap: float = param(1e-2, "Weight of the Laplacian commutativity term of eq. 5 in the loss.", (0.0, 1e3))
+    soft: str = param("softmax", "Soft correspondence: spectral (paper eqs. 12-13, squared and row-normalised) "
+                      "or softmax (of spectral embedding distances).", choices=("spectral", "softmax"))
+    temperature: float = param(0.01, "Softmax temperature, relative to k (soft: softmax only).", (1e-4, 10.0))
+    ridge: float = param(1e-3, "Extra ridge ||C||^2 in the loss's eq. 5 (keeps nearly singular systems stable).",
+                         (0.0, 1.0))
+    w_bij: float = param(1.0, "Weight of the bijectivity penalty ||C12 C21 - I||^2 / k in the loss.", (0.0, 1e3))
+    w_orth: float = param(1.0, "Weight of the orthogonality penalty ||C^T C - I||^2 / k in the loss.", (0.0, 1e3))
+    n_samples: int = param(500, "Vertices sampled per shape and step for the geodesic loss (bounds memory).", (8, 20000))
+    pairs: str = param("all", "Training pairs: all, or random:K (K random pairs).")
+    batch_pairs: int = param(4, "Pairs per optimisation step.", (1, 256))
+    max_steps: int = param(1000, "Maximum optimisation steps.", (1, 10**7))
+    lr: float = param(1e-3, "Adam learning rate.", (1e-7, 1.0))
+    val_fraction: float = param(0.2, "Fraction of the meshes held out for validation (when there are >= 5).", (0.0, 0.9))
+    n_val_pairs: int = param(20, "Validation pairs (at most).", (1, 10**5))
+    val_every: int = param(50, "Steps between validations.", (1, 10**6))
+    patience: int = param(6, "Validations without improvement before stopping early.", (1, 10**6))
+    time_limit: float = param(0.0, "Stop training after this many seconds (0 = no limit).", (0.0, None))
+    seed: int = param(0, "Random seed (weights, pairs, vertex samples).", (0, None))
+    threads: int = param(1, "torch CPU threads while training (fixed, for reproducible results).", (1, 256))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DFMConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+@dataclass
 class CacheConfig:
     """On-disk cache of prepared meshes."""
 
@@ -127,6 +164,7 @@ class Config:
     geodesics: GeodesicConfig = field(default_factory=GeodesicConfig)
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
+    dfm: DFMConfig = field(default_factory=DFMConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
 
     def to_dict(self) -> dict:

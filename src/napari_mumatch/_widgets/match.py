@@ -1,0 +1,481 @@
+"""Dock widget "Match to reference": every Surface layer matched to one reference, variance overlay, export.
+
+Two parts, as in :mod:`.groom`:
+
+- plain functions (no Qt): :func:`match_config`, :func:`layer_mesh`,
+  :func:`match_surfaces` (a generator yielding :class:`Progress`, returning a
+  :class:`MatchRecord`), :func:`mean_shape_layer_data`,
+  :func:`aligned_layer_data`, :func:`export_paths`, :func:`export_results`;
+- :class:`MatchWidget`, a magicgui container wiring them to the viewer: the
+  generator runs in a ``napari.qt.threading`` worker, which never touches layers;
+  the mean-shape layer is added on the main thread when it returns.
+
+Results are kept on the widget (``widget.record``) and in the module registry
+:data:`RECORDS` (key stored in the reference layer's ``metadata["mumatch"]``,
+with the target names only: napari copies metadata, so no big arrays there).
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
+                              FloatSpinBox)
+
+from ..engine.config import Config, MatchConfig, ResampleConfig
+from ..engine.errors import CancelledError, MumatchError
+
+_MATCH = MatchConfig()
+_RESAMPLE = ResampleConfig()
+
+# --------------------------------------------------------------------------- model (no Qt)
+
+
+@dataclass
+class MatchSettings:
+    """The widget's options (defaults from the engine's configuration)."""
+
+    n_vertices: int = _RESAMPLE.n_vertices
+    pmf: bool = _MATCH.pmf
+    reflection: str = _MATCH.reflection
+    k: int = _MATCH.k
+    k_max: int = _MATCH.k_max
+    w_orient: float = _MATCH.w_orient
+    rigid_starts: bool = _MATCH.rigid_starts
+
+
+@dataclass
+class Progress:
+    """One step of :func:`match_surfaces`: ``done`` of ``total`` in ``stage`` ("preparing" or "matching")."""
+
+    stage: str
+    done: int
+    total: int
+    name: str = ""
+
+    @property
+    def text(self) -> str:
+        return f"{self.stage} {self.name} ({self.done}/{self.total})"
+
+
+@dataclass
+class MatchRecord:
+    """A finished run: the engine's result and the input meshes it was computed from."""
+
+    result: object  # engine.collection.CollectionResult
+    inputs: dict  # name -> engine.mesh.Mesh (the layers' own vertices and faces at match time)
+    config: Config
+    key: str = field(default_factory=lambda: uuid.uuid4().hex)
+
+    @property
+    def reference(self) -> str:
+        return self.result.reference.name
+
+    @property
+    def targets(self) -> list[str]:
+        return list(self.result.correspondences)
+
+
+RECORDS: dict[str, MatchRecord] = {}  # key -> record, for the inspector (see module docstring)
+
+
+def match_config(settings: MatchSettings, base: Optional[Config] = None) -> Config:
+    """``base`` (default: engine defaults) with the widget's options; validated by the engine."""
+    cfg = (base or Config()).replace("resample", n_vertices=int(settings.n_vertices))
+    return cfg.replace("match", pmf=bool(settings.pmf), reflection=str(settings.reflection), k=int(settings.k),
+                       k_max=int(settings.k_max), w_orient=float(settings.w_orient),
+                       rigid_starts=bool(settings.rigid_starts))
+
+
+def layer_mesh(layer):
+    """A Surface layer's input mesh: its own (vertices, faces), named after the layer."""
+    from ..engine.mesh import Mesh
+
+    return Mesh(np.asarray(layer.vertices, dtype=np.float64), np.asarray(layer.faces, dtype=np.int64),
+                name=layer.name)
+
+
+def match_surfaces(reference, targets: list, config: Config, stop: Optional[threading.Event] = None):
+    """Prepare every mesh (cached) and match each target to ``reference``, yielding :class:`Progress`.
+
+    A generator; its return value is a :class:`MatchRecord`. It does what
+    :func:`.engine.collection.match_collection` does (one engine ``match`` per
+    pair, then ``analyse``), pair by pair here so that progress is yielded and
+    ``stop`` is checked between pairs without a helper thread. A pair that fails
+    is kept in ``result.failures``; the others go on.
+
+    Raises
+    ------
+    CancelledError
+        When ``stop`` is set (checked between meshes and between pairs).
+    MumatchError
+        When the reference cannot be prepared, or no target could be matched.
+    """
+    from ..engine.cache import Cache
+    from ..engine.collection import analyse
+    from ..engine.match import match
+    from ..engine.prepare import prepare
+
+    stop = stop if stop is not None else threading.Event()
+    cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
+    meshes = [reference] + [t for t in targets if t.name != reference.name]
+    prepared, failures = {}, {}
+    for i, mesh in enumerate(meshes):
+        if stop.is_set():
+            raise CancelledError(f"cancelled after preparing {i} of {len(meshes)} surfaces.")
+        yield Progress("preparing", i, len(meshes), mesh.name)
+        try:
+            prepared[mesh.name] = prepare(mesh, config, cache)
+        except MumatchError as exc:
+            if i == 0:
+                raise MumatchError(f"reference {mesh.name}: {exc}") from None
+            failures[mesh.name] = str(exc)
+    ref = prepared.pop(reference.name)
+    corrs = {}
+    for i, (name, p) in enumerate(prepared.items()):
+        if stop.is_set():
+            raise CancelledError(f"cancelled after matching {i} of {len(prepared)} pairs.")
+        yield Progress("matching", i, len(prepared), name)
+        try:
+            corrs[name] = match(ref, p, config)
+        except MumatchError as exc:
+            failures[name] = str(exc)
+    yield Progress("matching", len(prepared), len(prepared), "")
+    if not corrs:
+        raise MumatchError("no surface could be matched to the reference: " + "; ".join(failures.values()))
+    result = analyse(ref, prepared, corrs, failures)
+    return MatchRecord(result, {m.name: m for m in meshes}, config)
+
+
+def _units(layer) -> str:
+    units = getattr(layer, "units", None)
+    return str(units[0]) if units else "units"
+
+
+def display_offset(vertices, gap: float = 0.25) -> np.ndarray:
+    """A shift along the last (x) axis putting a copy of ``vertices`` beside the originals."""
+    v = np.asarray(vertices)
+    off = np.zeros(v.shape[1])
+    off[-1] = (1.0 + gap) * float(np.ptp(v[:, -1]))
+    return off
+
+
+def mean_shape_layer_data(record: MatchRecord, reference_layer=None) -> tuple:
+    """Surface layer-data tuple of the mean shape coloured by the per-vertex std.
+
+    The mean (centred at the origin by GPA) is moved to the reference's centroid
+    and then beside it along x (:func:`display_offset`), and gets the
+    reference layer's scale and translate, so it sits next to the reference.
+    """
+    res = record.result
+    ref_v = record.inputs[record.reference].vertices
+    shift = ref_v.mean(axis=0) + display_offset(ref_v)
+    std = np.asarray(res.std, dtype=np.float64)
+    units = _units(reference_layer) if reference_layer is not None else "units"
+    meta = {"name": f"mean shape (std, {units})", "colormap": "magma",
+            "contrast_limits": (0.0, max(float(std.max()), 1e-12)),
+            "metadata": {"mumatch_mean_of": record.key}}
+    if reference_layer is not None:
+        meta.update(scale=tuple(reference_layer.scale), translate=tuple(reference_layer.translate))
+    return (res.mean + shift, res.faces, std), meta, "surface"
+
+
+def aligned_shapes(result) -> np.ndarray:
+    """Every specimen's corresponded vertices Procrustes-aligned (scaled), at the mean's size."""
+    from ..engine.procrustes import gpa
+
+    reflections = [False] + [result.correspondences[n].reflected for n in result.names[1:]]
+    g = gpa(result.corresponded, scale=True, reflections=np.array(reflections))
+    size = float(np.sqrt(np.mean(np.sum(result.mean ** 2, axis=1))))  # gpa's mean has unit RMS radius
+    return g.aligned * size
+
+
+def aligned_layer_data(record: MatchRecord, reference_layer=None) -> list[tuple]:
+    """Hidden Surface layer-data tuples of the aligned individuals, placed over the mean shape."""
+    (mean_v, faces, _), meta, _ = mean_shape_layer_data(record, reference_layer)
+    shift = mean_v.mean(axis=0) - record.result.mean.mean(axis=0)
+    frame = {k: meta[k] for k in ("scale", "translate") if k in meta}
+    return [((shape + shift, faces), {"name": f"aligned {name}", "visible": False, "opacity": 0.6, **frame},
+             "surface") for name, shape in zip(record.result.names, aligned_shapes(record.result))]
+
+
+def export_paths(record: MatchRecord, folder) -> dict:
+    """The files :func:`export_results` writes: ``{target name or "mean": path}``."""
+    from ..engine.workflows import safe_name
+
+    folder = Path(folder)
+    ref = safe_name(record.reference)
+    paths = {t: folder / f"{ref}__{safe_name(t)}.csv" for t in record.targets}
+    paths["mean"] = folder / f"{ref}__mean.ply"
+    return paths
+
+
+def existing_exports(record: MatchRecord, folder) -> list[Path]:
+    """The export files already in ``folder`` (the GUI asks before overwriting them)."""
+    return [p for p in export_paths(record, folder).values() if p.exists()]
+
+
+def export_results(record: MatchRecord, folder, force: bool = False) -> list[Path]:
+    """Write one correspondence CSV per pair (the CLI's format) and the mean shape as PLY with ``std``.
+
+    Every path is checked first, so a refused overwrite writes nothing; each
+    file is written atomically.
+
+    Raises
+    ------
+    MumatchError
+        When a file exists and ``force`` is False, or the folder cannot be written.
+    """
+    from ..engine.atomic import check_writable
+    from ..engine.correspondence import write_csv
+    from ..engine.mesh import Mesh
+    from ..engine.mesh_io import write_mesh
+
+    paths = export_paths(record, folder)
+    for p in paths.values():
+        check_writable(p, force)
+    src = record.inputs[record.reference].vertices
+    for t in record.targets:
+        write_csv(paths[t], record.result.correspondences[t].input_map, src, record.inputs[t].vertices)
+    res = record.result
+    write_mesh(paths["mean"], Mesh(res.mean, res.faces, {"std": np.asarray(res.std)}, name="mean"))
+    return list(paths.values())
+
+
+def _guarded(gen):
+    """Return a MumatchError instead of raising it (napari would show a traceback)."""
+    try:
+        return (yield from gen)
+    except MumatchError as exc:
+        return exc
+
+
+# --------------------------------------------------------------------------- Qt widget
+
+
+@dataclass
+class _Run:
+    worker: object = None
+    stop: threading.Event = field(default_factory=threading.Event)
+    cancelled: bool = False
+    reference: str = ""
+
+
+class MatchWidget(Container):
+    """Match to reference: correspondences of Surface layers to one of them, mean shape and variance."""
+
+    def __init__(self, napari_viewer):
+        self._viewer = napari_viewer
+        self._run: Optional[_Run] = None
+        self.record: Optional[MatchRecord] = None
+        self.base_config = Config()  # engine defaults; the widget's options are applied on top
+        self._reference = ComboBox(label="Reference", choices=self._surface_choices,
+                                   tooltip="The surface every other one is matched to (its vertex order is kept).")
+        self._targets = Select(label="Targets", choices=self._surface_choices,
+                               tooltip="Surfaces to match to the reference (default: all the others).")
+        self._n = SpinBox(value=_RESAMPLE.n_vertices, min=100, max=100000, step=100, label="Vertices N",
+                          tooltip="Every surface is resampled to N near-uniform vertices before matching.")
+        self._pmf = CheckBox(value=_MATCH.pmf, text="Product manifold filter",
+                             tooltip="Make the map bijective and continuous (paper 3.2.3); slower.")
+        self._reflection = ComboBox(value=_MATCH.reflection, choices=["auto", "never", "always"], label="Reflection",
+                                    tooltip="Match targets as mirror images: auto (decided by distortion), never, "
+                                            "always.")
+        self._k = SpinBox(value=_MATCH.k, min=2, max=100, label="k",
+                          tooltip="Size of the initial functional map (the paper: 5 to 12).")
+        self._k_max = SpinBox(value=_MATCH.k_max, min=4, max=500, label="k max",
+                              tooltip="Final functional map size after ZoomOut (<= eigenpairs computed).")
+        self._w_orient = FloatSpinBox(value=_MATCH.w_orient, min=0.0, max=100.0, step=0.1, label="w orient",
+                                      tooltip="Weight of the orientation term (0 = off).")
+        self._rigid = CheckBox(value=_MATCH.rigid_starts, text="Rigid starts",
+                               tooltip="Also start from rigid alignments; the lowest-distortion start wins.")
+        self._advanced = Container(widgets=[self._k, self._k_max, self._w_orient, self._rigid], label="Advanced",
+                                   tooltip="More matching parameters (see `mumatch config --dump`).")
+        self._show_aligned = CheckBox(value=False, text="Show aligned individuals",
+                                      tooltip="Also add every Procrustes-aligned surface as a hidden layer.")
+        self._run_btn = PushButton(text="Match to reference", tooltip="Needs at least two Surface layers.")
+        self._progress = ProgressBar(value=0, min=0, max=1, label="Progress", tooltip="One step per pair.")
+        self._cancel_btn = PushButton(text="Cancel", enabled=False,
+                                      tooltip="Stop after the current pair; nothing of this run is kept.")
+        self._legend = Label(value="", label="Std", tooltip="Colour scale of the mean shape (magma: dark = low).")
+        self._export_btn = PushButton(text="Export correspondences", enabled=False,
+                                      tooltip="One CSV per pair (<reference>__<target>.csv) and the mean as PLY.")
+        self._status = Label(value="", tooltip="What the last run did.")
+        super().__init__(widgets=[self._reference, self._targets, self._n, self._pmf, self._reflection,
+                                  self._advanced, self._show_aligned, self._run_btn, self._progress,
+                                  self._cancel_btn, self._legend, self._export_btn, self._status])
+        self._run_btn.changed.connect(self.run)
+        self._cancel_btn.changed.connect(self.cancel)
+        self._export_btn.changed.connect(self._export_dialog)
+        self._reference.changed.connect(self._default_targets)
+        events = napari_viewer.layers.events
+        for ev in (events.inserted, events.removed, events.moved):
+            ev.connect(self._refresh)
+        self._refresh()
+
+    # ------------------------------------------------------------- layer lists
+
+    def _surface_choices(self, _widget=None):
+        from napari.layers import Surface
+
+        return [(layer.name, layer) for layer in self._viewer.layers
+                if isinstance(layer, Surface) and "mumatch_mean_of" not in layer.metadata
+                and not layer.name.startswith("aligned ")]
+
+    def _default_targets(self, *_):
+        ref = self._reference.value
+        self._targets.value = [layer for _, layer in self._surface_choices() if layer is not ref]
+
+    def _refresh(self, event=None):
+        self._reference.reset_choices()
+        self._targets.reset_choices()
+        self._default_targets()
+        self._sync_buttons()
+
+    def reset_choices(self, *_):
+        super().reset_choices()
+        self._sync_buttons()
+
+    def _sync_buttons(self):
+        running = self._run is not None
+        self._run_btn.enabled = not running and len(self._surface_choices()) >= 2
+        self._cancel_btn.enabled = running
+        self._export_btn.enabled = not running and self.record is not None
+
+    @property
+    def running(self) -> bool:
+        return self._run is not None
+
+    def settings(self) -> MatchSettings:
+        return MatchSettings(n_vertices=int(self._n.value), pmf=bool(self._pmf.value),
+                             reflection=str(self._reflection.value), k=int(self._k.value),
+                             k_max=int(self._k_max.value), w_orient=float(self._w_orient.value),
+                             rigid_starts=bool(self._rigid.value))
+
+    # ------------------------------------------------------------- running
+
+    def run(self, *_):
+        """Start matching in a worker thread."""
+        from napari.qt.threading import create_worker
+        from napari.utils.notifications import show_error
+
+        ref = self._reference.value
+        targets = [t for t in self._targets.value if t is not ref]
+        if ref is None or self._run is not None:
+            return
+        try:
+            if not targets:
+                raise MumatchError("choose at least one target surface other than the reference.")
+            config = match_config(self.settings(), self.base_config)
+            reference, meshes = layer_mesh(ref), [layer_mesh(t) for t in targets]
+        except MumatchError as exc:
+            show_error(str(exc))
+            return
+        run = _Run(reference=ref.name)
+        worker = create_worker(_guarded, match_surfaces(reference, meshes, config, run.stop), _start_thread=False)
+        run.worker = worker
+        worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
+        worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
+        worker.finished.connect(lambda run=run: self._on_finished(run))
+        self._run = run
+        self._progress.value = 0
+        self._status.value = "starting..."
+        self._sync_buttons()
+        worker.start()
+
+    def cancel(self, *_):
+        """Stop the running worker between pairs; nothing of the run is kept."""
+        run = self._run
+        if run is None:
+            return
+        run.cancelled = True
+        run.stop.set()
+        run.worker.quit()
+        self._status.value = "cancelling..."
+
+    def _on_progress(self, run: _Run, p: Progress):
+        if run is not self._run or run.cancelled:
+            return
+        self._progress.max = max(p.total, 1)
+        self._progress.value = p.done
+        self._status.value = p.text
+
+    def _on_returned(self, run: _Run, record):
+        from napari.utils.notifications import show_error, show_warning
+
+        if run.cancelled:
+            return
+        if isinstance(record, MumatchError):
+            show_error(str(record))
+            self._status.value = str(record)
+            return
+        for name, message in record.result.failures.items():
+            show_warning(f"{name}: {message}")
+        self.record = record
+        RECORDS[record.key] = record
+        ref_layer = self._layer(record.reference)
+        if ref_layer is not None:
+            ref_layer.metadata["mumatch"] = {"targets": record.targets, "record": record.key}
+        self.add_result_layers(record, ref_layer)
+        n_ok, n_bad = len(record.targets), len(record.result.failures)
+        self._status.value = f"{n_ok} pair(s) matched" + (f", {n_bad} failed." if n_bad else ".")
+
+    def _layer(self, name):
+        return self._viewer.layers[name] if name in self._viewer.layers else None
+
+    def add_result_layers(self, record: MatchRecord, reference_layer=None):
+        """Add (or replace) the mean-shape layer, and the aligned individuals when asked; update the legend."""
+        from napari.layers import Layer
+
+        data, meta, kind = mean_shape_layer_data(record, reference_layer)
+        for layer in [la for la in self._viewer.layers if la.name == meta["name"]
+                      or ("mumatch_mean_of" in la.metadata and la.name.startswith("mean shape"))]:
+            self._viewer.layers.remove(layer)
+        if self._show_aligned.value:
+            for d, m, k in aligned_layer_data(record, reference_layer):
+                if m["name"] in self._viewer.layers:
+                    self._viewer.layers.remove(m["name"])
+                self._viewer.add_layer(Layer.create(d, m, k))
+        self.mean_layer = self._viewer.add_layer(Layer.create(data, meta, kind))
+        std = data[2]
+        units = meta["name"][len("mean shape (std, "):-1]
+        self._legend.value = f"{std.min():.3g} (dark) to {std.max():.3g} (bright) {units}"
+
+    def _on_finished(self, run: _Run):
+        if run is not self._run:
+            return
+        if run.cancelled:
+            self._status.value = "cancelled."
+        self._run = None
+        self._sync_buttons()
+
+    # ------------------------------------------------------------- export
+
+    def _export_dialog(self, *_):
+        from napari.utils.notifications import show_error, show_info
+        from qtpy.QtWidgets import QFileDialog, QMessageBox
+
+        if self.record is None:
+            return
+        folder = QFileDialog.getExistingDirectory(self.native, "Export correspondences to folder")
+        if not folder:
+            return
+        existing = existing_exports(self.record, folder)
+        force = False
+        if existing:
+            answer = QMessageBox.question(self.native, "Overwrite?",
+                                          f"{len(existing)} file(s) exist in {folder}, e.g. {existing[0].name}. "
+                                          "Overwrite them?")
+            if answer != QMessageBox.StandardButton.Yes:
+                return
+            force = True
+        try:
+            written = export_results(self.record, folder, force=force)
+        except MumatchError as exc:
+            show_error(str(exc))
+            return
+        show_info(f"wrote {len(written)} file(s) to {folder}.")
