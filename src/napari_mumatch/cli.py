@@ -235,6 +235,64 @@ def cmd_demo(args):
     return run_demo(args.output, force=args.force, quiet=args.quiet, vertices=args.vertices)
 
 
+def cmd_batch(args):
+    """Match many pairs of meshes on a dask cluster, resuming from OUT/manifest.json."""
+    from .engine import batch
+
+    if args.status:
+        return _batch_status(args.status)
+    modes = [m for m in (args.reference is not None, args.all_pairs, args.pairs is not None) if m]
+    if args.folder is None or args.output is None or len(modes) != 1:
+        raise MumatchError("batch needs DIR, -o OUT and exactly one of --reference NAME, --all-pairs, --pairs "
+                           "PAIRS.csv (or --status OUT alone).")
+    spec = (("reference", args.reference) if args.reference is not None else ("all", None) if args.all_pairs
+            else ("csv", args.pairs))
+    cfg = _config(args)
+    if args.dfm and not Path(args.dfm).is_file():
+        raise MumatchError(f"--dfm {args.dfm}: no such model file.")
+    client = batch.make_client(args.workers, args.scheduler, dashboard=args.dashboard)
+    bar = None
+    failures = 0
+
+    def progress(event, name, entry):
+        nonlocal bar, failures
+        if event == "start":
+            bar = Progress(int(name), "pairs", args.quiet, unit="pair")
+            return
+        failures += event == "failed"
+        bar.update(1, postfix=f"{failures} failed" if failures else None)
+
+    try:
+        if args.dashboard:
+            say(args, f"dask dashboard: {client.dashboard_link}")
+        result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
+                                 force=args.force, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+        batch.close_client(client)
+    failed = [e for e in result.manifest["pairs"].values() if e["status"] == "failed"]
+    for e in failed:
+        print(f"  failed {e['source']} -> {e['target']}: {e['message']}", file=sys.stderr)
+    say(args, result.summary())
+    return 1 if failed else 0
+
+
+def _batch_status(out):
+    from .engine.batch import read_manifest, status_counts
+
+    manifest = read_manifest(out)
+    if manifest is None:
+        raise MumatchError(f"{out}: no readable manifest.json; is this a 'mumatch batch' output folder?")
+    c = status_counts(manifest)
+    print(f"{out}: {len(manifest['pairs'])} pairs: {c['done']} done, {c['failed']} failed, {c['pending']} pending "
+          f"(updated {manifest.get('updated', '?')})")
+    for e in manifest["pairs"].values():
+        if e["status"] == "failed":
+            print(f"  failed {e['source']} -> {e['target']}: {e['message']}")
+    return 0
+
+
 # --- parser --------------------------------------------------------------------------------------
 
 
@@ -331,6 +389,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", metavar="CFG.yml", help="a YAML configuration to merge over the defaults")
     s.add_argument("--quiet", "-q", action="store_true", help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_config)
+    s = sub.add_parser(
+        "batch", help="match many pairs of meshes on a dask cluster (resumable)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Match pairs of the meshes in DIR (names = file stems) and write OUT/pairs/<source>__<target>.csv\n"
+        "(the 'mumatch match' format) and .npz, with OUT/manifest.json recording parameters, versions, input\n"
+        "hashes and every pair's status. Rerunning the same command recomputes only pairs that are missing,\n"
+        "failed or stale (an input or parameter changed). Prepared meshes are cached in config cache.folder,\n"
+        "else OUT/cache. Exit status 1 if any pair failed. See docs/batch.md.")
+    s.add_argument("folder", nargs="?", metavar="DIR", help="folder of mesh files (ply, obj, off, stl, vtk, vtp)")
+    s.add_argument("-o", "--output", metavar="OUT", help="output folder")
+    s.add_argument("--reference", metavar="NAME", help="match NAME (a file stem) to every other mesh")
+    s.add_argument("--all-pairs", action="store_true", help="match every unordered pair once (source = first by name)")
+    s.add_argument("--pairs", metavar="PAIRS.csv", help="CSV with columns source,target (file stems)")
+    s.add_argument("--workers", type=int, default=2, metavar="N", help="local worker processes (default 2)")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="use a running dask scheduler (e.g. tcp://host:8786) instead")
+    s.add_argument("--dashboard", action="store_true", help="print the dask dashboard link")
+    s.add_argument("--dfm", metavar="MODEL.pt", help="a deep functional maps model from 'mumatch train'")
+    s.add_argument("--status", metavar="OUT", help="only print the done/failed/pending counts of OUT and the failures")
+    common(s)
+    s.set_defaults(func=cmd_batch)
     return p
 
 

@@ -17,6 +17,12 @@ contributions:
     - id: napari-mumatch.groom_widget
       python_name: napari_mumatch._widgets.groom:GroomWidget
       title: Surfaces from labels
+    - id: napari-mumatch.match_widget
+      python_name: napari_mumatch._widgets.match:MatchWidget
+      title: Match to reference
+    - id: napari-mumatch.inspector_widget
+      python_name: napari_mumatch._widgets.inspector:InspectorWidget
+      title: Correspondence inspector
   readers:
     - command: napari-mumatch.get_reader
       filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtp"]
@@ -36,6 +42,10 @@ contributions:
   widgets:
     - command: napari-mumatch.groom_widget
       display_name: Surfaces from labels
+    - command: napari-mumatch.match_widget
+      display_name: Match to reference
+    - command: napari-mumatch.inspector_widget
+      display_name: Correspondence inspector
   menus:
     # Labels -> Surface layers is a layer-type conversion (NAP-6 contributable menu).
     napari/layers/layer_type:

@@ -247,12 +247,19 @@ def export_results(record: MatchRecord, folder, force: bool = False) -> list[Pat
     return list(paths.values())
 
 
+@dataclass
+class _Failed:
+    """A MumatchError returned by the worker (superqt re-raises a returned Exception, so it is wrapped)."""
+
+    error: MumatchError
+
+
 def _guarded(gen):
-    """Return a MumatchError instead of raising it (napari would show a traceback)."""
+    """Return a MumatchError wrapped in :class:`_Failed` instead of raising it (napari would show a traceback)."""
     try:
         return (yield from gen)
     except MumatchError as exc:
-        return exc
+        return _Failed(exc)
 
 
 # --------------------------------------------------------------------------- Qt widget
@@ -409,9 +416,9 @@ class MatchWidget(Container):
 
         if run.cancelled:
             return
-        if isinstance(record, MumatchError):
-            show_error(str(record))
-            self._status.value = str(record)
+        if isinstance(record, _Failed):
+            show_error(str(record.error))
+            self._status.value = str(record.error)
             return
         for name, message in record.result.failures.items():
             show_warning(f"{name}: {message}")

@@ -27,6 +27,7 @@ from .prepare import PreparedMesh
 from .rigid import rigid_starts
 
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
+SCREEN_K = 40  # ZoomOut size at which the starts are compared
 
 
 class _Shape:
@@ -74,12 +75,13 @@ def _check_pair(source: PreparedMesh, target: PreparedMesh, mc) -> list[str]:
     return warnings
 
 
-def _zoomout(s1: _Shape, s2: _Shape, C, mc, timings):
+def _zoomout(s1: _Shape, s2: _Shape, C, mc, timings, k_max=None):
+    k_max = mc.k_max if k_max is None else k_max
     t0 = time.perf_counter()
     sub = None
     if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
         sub = (s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples))
-    C, p2p = rf.zoomout(C, s1.p.evecs, s2.p.evecs, s2.p.mass, mc.k_max, mc.zoomout_step, subsample=sub, return_all=True)
+    C, p2p = rf.zoomout(C, s1.p.evecs, s2.p.evecs, s2.p.mass, k_max, mc.zoomout_step, subsample=sub, return_all=True)
     timings["zoomout"] = timings.get("zoomout", 0) + time.perf_counter() - t0
     return C, p2p
 
@@ -139,12 +141,22 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
                 C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
                 starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
         timings["rigid"] = time.perf_counter() - t0
-    out = []
+    # Every start goes up to a middle size and is scored there; only the best start of
+    # each handedness is carried on to k_max (ZoomOut's cost grows with k).
+    k_mid = min(mc.k_max, max(mc.k + 1, SCREEN_K))
+    screened = {}
     for name, _, C0 in starts:
-        C, p2p = _zoomout(s1, s2, C0, mc, timings)
+        C, p2p = _zoomout(s1, s2, C0, mc, timings, k_mid)
         reflected = map_reverses_orientation(p2p, s1.p.vertices, s1.p.faces, s2.p.vertices, s2.p.faces)
-        if reflected in hands:
-            out.append((name, reflected, C, p2p, _distortion(p2p, s1.p, s2.p, mc)))
+        d = _distortion(p2p, s1.p, s2.p, mc)
+        if reflected in hands and (reflected not in screened or d < screened[reflected][4]):
+            screened[reflected] = (name, reflected, C, p2p, d)
+    out = []
+    for name, reflected, C, p2p, d in screened.values():
+        if k_mid < mc.k_max:
+            C, p2p = _zoomout(s1, s2, C, mc, timings)
+            d = _distortion(p2p, s1.p, s2.p, mc)
+        out.append((name, reflected, C, p2p, d))
     if not out:
         raise MumatchError(f"{s2.p.name} -> {s1.p.name}: no start gave a map of the requested handedness "
                            f"(reflection={mc.reflection}); try --reflection auto.")

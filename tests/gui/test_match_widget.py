@@ -1,0 +1,277 @@
+"""'Match to reference': the plain model functions, then the Qt widget in a viewer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("napari")
+pytest.importorskip("magicgui")
+
+from napari_mumatch._widgets.match import (  # noqa: E402
+    RECORDS,
+    MatchSettings,
+    MatchWidget,
+    Progress,
+    aligned_shapes,
+    export_paths,
+    export_results,
+    layer_mesh,
+    match_config,
+    match_surfaces,
+)
+from napari_mumatch.engine.config import config_from_dict  # noqa: E402
+from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
+from napari_mumatch.engine.samples import ellipsoid_mesh  # noqa: E402
+
+AXES = [(1.0, 0.7, 0.5), (1.15, 0.65, 0.45), (0.9, 0.8, 0.55)]
+SMALL = {"spectral": {"n_eigen": 40}, "descriptors": {"n_eigen": 40, "n_hks": 8, "n_wks": 8}}
+SETTINGS = MatchSettings(n_vertices=300, k_max=30)
+
+
+@pytest.fixture
+def config(tmp_path):
+    return match_config(SETTINGS, config_from_dict({**SMALL, "cache": {"folder": str(tmp_path / "cache")}}))
+
+
+@pytest.fixture(scope="module")
+def meshes():
+    return [ellipsoid_mesh(a, 3, name=f"egg{i}") for i, a in enumerate(AXES)]
+
+
+def run_to_end(gen):
+    items = []
+    while True:
+        try:
+            items.append(next(gen))
+        except StopIteration as stop:
+            return items, stop.value
+
+
+def engine_collection(meshes, config):
+    from napari_mumatch.engine.cache import Cache
+    from napari_mumatch.engine.collection import match_collection
+    from napari_mumatch.engine.prepare import prepare
+
+    cache = Cache(config.cache.folder, enabled=True)
+    prepared = {m.name: prepare(m, config, cache) for m in meshes}
+    ref = prepared.pop(meshes[0].name)
+    return match_collection(ref, prepared, config)
+
+
+# --------------------------------------------------------------------------- model
+
+
+def test_match_config_applies_settings():
+    cfg = match_config(MatchSettings(n_vertices=500, pmf=False, reflection="never", k=6, k_max=40, w_orient=0.0,
+                                     rigid_starts=False))
+    assert cfg.resample.n_vertices == 500 and not cfg.match.pmf and cfg.match.reflection == "never"
+    assert (cfg.match.k, cfg.match.k_max, cfg.match.w_orient, cfg.match.rigid_starts) == (6, 40, 0.0, False)
+    with pytest.raises(MumatchError, match="k_max"):
+        match_config(MatchSettings(k_max=1))
+
+
+def test_match_surfaces_equals_engine_collection(meshes, config):
+    items, record = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
+    assert all(isinstance(p, Progress) for p in items)
+    assert [(p.stage, p.done) for p in items] == [("preparing", 0), ("preparing", 1), ("preparing", 2),
+                                                  ("matching", 0), ("matching", 1), ("matching", 2)]
+    expected = engine_collection(meshes, config)
+    assert record.targets == ["egg1", "egg2"] and record.result.names == expected.names
+    for name in record.targets:
+        np.testing.assert_array_equal(record.result.correspondences[name].p2p, expected.correspondences[name].p2p)
+        np.testing.assert_array_equal(record.result.correspondences[name].input_map,
+                                      expected.correspondences[name].input_map)
+    np.testing.assert_allclose(record.result.std, expected.std)
+
+
+def test_match_surfaces_stops_when_asked(meshes, config):
+    import threading
+
+    stop = threading.Event()
+    gen = match_surfaces(meshes[0], meshes[1:], config, stop)
+    next(gen)
+    stop.set()
+    with pytest.raises(CancelledError):
+        run_to_end(gen)
+
+
+def test_aligned_shapes_are_at_mean_size(meshes, config):
+    _, record = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
+    aligned = aligned_shapes(record.result)
+    mean = record.result.mean
+    assert aligned.shape == record.result.corresponded.shape
+    size = np.sqrt(np.mean(np.sum(mean ** 2, axis=1)))
+    np.testing.assert_allclose(np.sqrt(np.mean(np.sum(aligned ** 2, axis=2), axis=1)), size)  # each at mean size
+    avg = aligned.mean(axis=0)  # the Procrustes mean up to its unit-size normalisation
+    c = np.sum(avg * mean) / np.sum(mean * mean)
+    assert 0.95 < c <= 1.0 + 1e-9
+    np.testing.assert_allclose(avg, c * mean, atol=1e-6 * size)
+
+
+def test_export_writes_cli_csv_and_refuses_overwrite(meshes, config, tmp_path):
+    from napari_mumatch.engine.correspondence import format_csv
+    from napari_mumatch.engine.mesh_io import read_mesh
+
+    _, record = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
+    out = tmp_path / "out"
+    written = export_results(record, out)
+    assert sorted(p.name for p in written) == ["egg0__egg1.csv", "egg0__egg2.csv", "egg0__mean.ply"]
+    corr = record.result.correspondences["egg2"]
+    assert (out / "egg0__egg2.csv").read_text() == format_csv(corr.input_map, meshes[0].vertices, meshes[2].vertices)
+    mean = read_mesh(out / "egg0__mean.ply")
+    np.testing.assert_allclose(mean.point_data["std"], record.result.std)
+    before = {p: p.stat().st_mtime_ns for p in written}
+    (out / "egg0__mean.ply").unlink()
+    with pytest.raises(MumatchError, match="already exists"):
+        export_results(record, out)
+    assert not (out / "egg0__mean.ply").exists()  # checked first: nothing written
+    assert export_results(record, out, force=True) == written
+    assert all(p.exists() for p in before)
+
+
+def test_export_names_are_safe(meshes, config):
+    _, record = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
+    record.inputs["a/b c"] = record.inputs.pop("egg1")
+    record.result.correspondences["a/b c"] = record.result.correspondences.pop("egg1")
+    assert export_paths(record, "/x")["a/b c"].name == "egg0__a_b_c.csv"
+
+
+# --------------------------------------------------------------------------- widget
+
+
+@pytest.fixture
+def viewer_widget(make_napari_viewer, tmp_path):
+    viewer = make_napari_viewer()
+    widget = MatchWidget(viewer)
+    widget.base_config = config_from_dict({**SMALL, "cache": {"folder": str(tmp_path / "cache")}})
+    widget._n.value, widget._k_max.value = SETTINGS.n_vertices, SETTINGS.k_max
+    viewer.window.add_dock_widget(widget, name="Match to reference")
+    return viewer, widget
+
+
+def add_eggs(viewer, meshes):
+    return [viewer.add_surface((m.vertices, m.faces), name=m.name) for m in meshes]
+
+
+def run_widget(widget, qtbot):
+    widget.run()
+    assert widget.running and widget._cancel_btn.enabled and not widget._run_btn.enabled
+    qtbot.waitUntil(lambda: not widget.running, timeout=60000)
+
+
+def test_button_needs_two_surfaces_and_targets_default_to_others(viewer_widget, meshes):
+    viewer, widget = viewer_widget
+    assert not widget._run_btn.enabled
+    a = viewer.add_surface((meshes[0].vertices, meshes[0].faces), name="a")
+    assert not widget._run_btn.enabled
+    b, c = (viewer.add_surface((m.vertices, m.faces), name=n) for m, n in zip(meshes[1:], "bc"))
+    assert widget._run_btn.enabled and widget._reference.value is a
+    assert list(widget._targets.value) == [b, c]
+    widget._reference.value = b
+    assert list(widget._targets.value) == [a, c]
+    assert layer_mesh(a).name == "a" and np.array_equal(layer_mesh(a).vertices, meshes[0].vertices)
+
+
+def test_every_option_has_a_tooltip(viewer_widget):
+    _, widget = viewer_widget
+    assert all(w.tooltip for w in widget) and all(w.tooltip for w in widget._advanced)
+
+
+def test_widget_matches_like_engine_and_adds_variance(viewer_widget, meshes, qtbot):
+    viewer, widget = viewer_widget
+    ref, *_ = add_eggs(viewer, meshes)
+    widget._show_aligned.value = True
+    run_widget(widget, qtbot)
+    record = widget.record
+    assert record is not None and RECORDS[record.key] is record
+    assert ref.metadata["mumatch"] == {"targets": ["egg1", "egg2"], "record": record.key}
+    expected = engine_collection(meshes, match_config(SETTINGS, widget.base_config))
+    for name in ("egg1", "egg2"):
+        np.testing.assert_array_equal(record.result.correspondences[name].p2p, expected.correspondences[name].p2p)
+    mean = viewer.layers["mean shape (std, pixel)"]
+    std = mean.vertex_values
+    assert np.all(np.isfinite(std)) and std.min() >= 0 and std.max() > 0
+    assert mean.contrast_limits == [0.0, pytest.approx(std.max())]
+    # beside the reference along x, not over it
+    assert mean.vertices[:, -1].min() > ref.vertices[:, -1].max()
+    aligned = [la for la in viewer.layers if la.name.startswith("aligned ")]
+    assert len(aligned) == 3 and not any(la.visible for la in aligned)
+    assert "pixel" in widget._legend.value and widget._export_btn.enabled
+
+
+def test_rerun_uses_cache(viewer_widget, meshes, qtbot, monkeypatch):
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    run_widget(widget, qtbot)
+    first = widget.record
+    from napari_mumatch.engine import prepare as prep
+
+    def fail(*a, **k):
+        raise AssertionError("prepared again instead of using the cache")
+
+    monkeypatch.setattr(prep, "_compute", fail)
+    run_widget(widget, qtbot)
+    assert widget.record is not first
+    np.testing.assert_array_equal(widget.record.result.std, first.result.std)
+    assert sum(la.name.startswith("mean shape") for la in viewer.layers) == 1
+
+
+def test_cancel_keeps_nothing(viewer_widget, meshes, qtbot, tmp_path):
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    cache = tmp_path / "cancel-cache"
+    widget.base_config = config_from_dict({**SMALL, "cache": {"folder": str(cache)}})
+    widget.run()
+    run = widget._run
+    widget.cancel()
+    assert run.stop.is_set()
+    qtbot.waitUntil(lambda: not widget.running, timeout=60000)
+    qtbot.wait(200)
+    assert widget.record is None and widget._status.value == "cancelled."
+    assert not any(la.name.startswith("mean shape") for la in viewer.layers)
+    assert not widget._export_btn.enabled and widget._run_btn.enabled
+    assert not [p for p in tmp_path.rglob("*") if ".part" in p.name]  # no half-written cache entry or file
+
+
+def test_failed_pair_is_notified_and_others_go_on(viewer_widget, meshes, qtbot, monkeypatch):
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    tiny = viewer.add_surface((np.zeros((3, 3)), np.array([[0, 1, 2]])), name="tiny")  # zero area
+    assert tiny in widget._targets.value
+    notes = []
+    monkeypatch.setattr("napari.utils.notifications.show_warning", notes.append)
+    run_widget(widget, qtbot)
+    assert widget.record.targets == ["egg1", "egg2"] and list(widget.record.result.failures) == ["tiny"]
+    assert len(notes) == 1 and notes[0].startswith("tiny: ") and "\n" not in notes[0]
+
+
+def test_screenshot_of_variance_is_not_blank(viewer_widget, meshes, qtbot):
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    run_widget(widget, qtbot)
+    for layer in viewer.layers:
+        layer.visible = layer.name.startswith("mean shape")
+    viewer.dims.ndisplay = 3
+    viewer.window.show()
+    viewer.reset_view()
+    shot = viewer.screenshot(canvas_only=True)
+    assert shot.ndim == 3 and float(shot[..., :3].std()) > 5.0
+
+
+def test_engine_error_is_a_notification(viewer_widget, meshes, qtbot, monkeypatch):
+    viewer, widget = viewer_widget
+    viewer.add_surface((np.zeros((3, 3)), np.array([[0, 1, 2]])), name="flat ref")  # zero area: cannot be prepared
+    add_eggs(viewer, meshes[:1])
+    errors = []
+    monkeypatch.setattr("napari.utils.notifications.show_error", errors.append)
+    run_widget(widget, qtbot)
+    assert len(errors) == 1 and errors[0].startswith("reference flat ref: ") and widget.record is None
+
+
+@pytest.mark.parametrize("name, cls", [("Match to reference", "MatchWidget"),
+                                       ("Correspondence inspector", "InspectorWidget")])
+def test_widgets_open_from_plugin_menu(make_napari_viewer, name, cls):
+    viewer = make_napari_viewer()
+    _, widget = viewer.window.add_plugin_dock_widget("napari-mumatch", name)
+    assert type(widget).__name__ == cls
