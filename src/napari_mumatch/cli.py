@@ -250,7 +250,7 @@ def cmd_batch(args):
     cfg = _config(args)
     if args.dfm and not Path(args.dfm).is_file():
         raise MumatchError(f"--dfm {args.dfm}: no such model file.")
-    client = batch.make_client(args.workers, args.scheduler, dashboard=args.dashboard)
+    client = batch.make_client(args.workers, args.scheduler)
     bar = None
     failures = 0
 

@@ -30,6 +30,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
                               SpinBox)
 
+from ._worker import Failed, guarded
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
 
@@ -218,14 +219,6 @@ class _Run:
     n_vertices: int = 0
 
 
-def _guarded(gen):
-    """Return a MumatchError instead of raising it (napari would show a traceback)."""
-    try:
-        return (yield from gen)
-    except MumatchError as exc:
-        return exc
-
-
 class GroomWidget(Container):
     """Surfaces from labels: groom the objects of a Labels layer into Surface layers."""
 
@@ -314,7 +307,7 @@ class GroomWidget(Container):
         data = layer.data[0] if layer.multiscale else layer.data
         spacing = tuple(float(s) for s in layer.scale)
         run = _Run(labels_name=layer.name, frame=labels_frame(layer), n_vertices=settings.n_vertices)
-        worker = create_worker(_guarded, groom_surfaces(data, spacing, settings, run.stop), _start_thread=False)
+        worker = create_worker(guarded, groom_surfaces(data, spacing, settings, run.stop), _start_thread=False)
         run.worker = worker
         worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
         worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
@@ -348,9 +341,9 @@ class GroomWidget(Container):
 
         if run.cancelled:
             return
-        if isinstance(result, MumatchError):
-            show_error(str(result))
-            self._status.value = str(result)
+        if isinstance(result, Failed):
+            show_error(str(result.error))
+            self._status.value = str(result.error)
             return
         for level, message in object_notices(result):
             (show_info if level == "info" else show_warning)(message)

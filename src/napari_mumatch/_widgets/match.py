@@ -27,6 +27,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
                               FloatSpinBox)
 
+from ._worker import Failed, guarded
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
 
@@ -247,21 +248,6 @@ def export_results(record: MatchRecord, folder, force: bool = False) -> list[Pat
     return list(paths.values())
 
 
-@dataclass
-class _Failed:
-    """A MumatchError returned by the worker (superqt re-raises a returned Exception, so it is wrapped)."""
-
-    error: MumatchError
-
-
-def _guarded(gen):
-    """Return a MumatchError wrapped in :class:`_Failed` instead of raising it (napari would show a traceback)."""
-    try:
-        return (yield from gen)
-    except MumatchError as exc:
-        return _Failed(exc)
-
-
 # --------------------------------------------------------------------------- Qt widget
 
 
@@ -383,7 +369,7 @@ class MatchWidget(Container):
             show_error(str(exc))
             return
         run = _Run(reference=ref.name)
-        worker = create_worker(_guarded, match_surfaces(reference, meshes, config, run.stop), _start_thread=False)
+        worker = create_worker(guarded, match_surfaces(reference, meshes, config, run.stop), _start_thread=False)
         run.worker = worker
         worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
         worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
@@ -416,7 +402,7 @@ class MatchWidget(Container):
 
         if run.cancelled:
             return
-        if isinstance(record, _Failed):
+        if isinstance(record, Failed):
             show_error(str(record.error))
             self._status.value = str(record.error)
             return

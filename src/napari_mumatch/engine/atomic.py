@@ -13,6 +13,9 @@ from pathlib import Path
 
 from .errors import MumatchError
 
+_UMASK = os.umask(0o022)  # read the process umask once (setting it back at once)
+os.umask(_UMASK)
+
 
 def check_writable(path: str | os.PathLike, force: bool = False) -> Path:
     """Refuse to overwrite ``path`` unless ``force``; make sure its folder exists."""
@@ -40,6 +43,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     except OSError as exc:
         raise MumatchError(f"cannot write to {path.parent}: {exc.strerror}; check the folder exists and is writable.") from None
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; outputs get the usual permissions
     try:
         yield Path(tmp)
         os.replace(tmp, path)

@@ -94,7 +94,8 @@ def read_pairs_csv(path: str | os.PathLike, names) -> list[tuple[str, str]]:
         s, t = (row["source"] or "").strip(), (row["target"] or "").strip()
         for n in (s, t):
             if n not in names:
-                raise MumatchError(f"{path}: line {number}: {n!r} is not a mesh of the folder (file stems: {_few(names)}).")
+                raise MumatchError(f"{path}: line {number}: {n!r} is not a mesh of the folder "
+                                   f"(file stems: {_few(names)}).")
         if s == t:
             raise MumatchError(f"{path}: line {number}: source and target are both {s!r}.")
         if (s, t) not in pairs:
@@ -330,6 +331,8 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
     entries, todo = {}, []
     for s, t in pairs:
         name = pair_name(s, t)
+        if name in entries:  # "a__b" + "c" and "a" + "b__c"
+            raise MumatchError(f"pairs ({s}, {t}) and another both give the output name {name!r}; rename a mesh.")
         key = pair_key(hashes[s], hashes[t], params, versions, model_hash)
         if not force and is_done(old_pairs.get(name), key, out):
             entries[name] = dict(old_pairs[name])
@@ -339,7 +342,8 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
                          "distortion": None, "reflected": None, "message": ""}
         todo.append(name)
     manifest = {
-        "format": MANIFEST_FORMAT, "folder": str(Path(folder).resolve()), "pairs_mode": [mode, str(arg) if arg else None],
+        "format": MANIFEST_FORMAT, "folder": str(Path(folder).resolve()),
+        "pairs_mode": [mode, str(arg) if arg else None],
         "config": config.to_dict(), "cache_folder": config.cache.folder, "versions": versions,
         "dfm_model": {"path": str(model), "sha256": model_hash} if model else None,
         "inputs": {n: {"file": str(meshes[n].resolve()), "sha256": hashes[n]} for n in used},
@@ -354,8 +358,8 @@ def with_cache_folder(config: Config, out) -> Config:
     return config.replace("cache", folder=str(Path(folder).expanduser().resolve()))
 
 
-def make_client(workers: int = 2, scheduler: str | None = None, dashboard: bool = False):
-    """A Client on ``scheduler``, or on a new LocalCluster of single-threaded worker processes."""
+def make_client(workers: int = 2, scheduler: str | None = None):
+    """A Client on ``scheduler``, or on a new LocalCluster of ``workers`` single-threaded worker processes."""
     import logging
 
     import dask
@@ -368,10 +372,11 @@ def make_client(workers: int = 2, scheduler: str | None = None, dashboard: bool 
             raise MumatchError(f"cannot connect to the dask scheduler at {scheduler}: {exc}.") from None
     if workers < 1:
         raise MumatchError(f"--workers must be at least 1, got {workers}.")
+    # ":0": a free port (the scheduler's HTTP server starts even with the dashboard off, and 8787 may be taken).
     # BLAS/OpenMP read these at import, before the nanny's env is applied: pre-spawn-environ sets them first.
     with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
-                               dashboard_address=":0" if dashboard else None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.ERROR)
     client = Client(cluster)
     client._mumatch_owns_cluster = True  # close the cluster with the client
     return client
@@ -410,6 +415,8 @@ def run_batch(folder, out, pairs_spec, config: Config | None = None, client=None
     """
     from distributed import as_completed
 
+    if client is None:
+        raise ValueError("run_batch needs a distributed.Client (see make_client).")
     out = Path(out)
     config = with_cache_folder(config or Config(), out)
     (out / "pairs").mkdir(parents=True, exist_ok=True)
@@ -430,8 +437,9 @@ def run_batch(folder, out, pairs_spec, config: Config | None = None, client=None
     for name in todo:
         e = manifest["pairs"][name]
         s, t = e["source"], e["target"]
-        f = client.submit(pair_task, str(meshes[s].resolve()), str(meshes[t].resolve()), str((out / e["csv"]).resolve()),
-                          str((out / e["npz"]).resolve()), cfg, model, preps[s], preps[t], key=f"pair-{name}-{_tok()}")
+        f = client.submit(pair_task, str(meshes[s].resolve()), str(meshes[t].resolve()),
+                          str((out / e["csv"]).resolve()), str((out / e["npz"]).resolve()), cfg, model,
+                          preps[s], preps[t], key=f"pair-{name}-{_tok()}")
         futures[f] = name
     done = failed = 0
     try:
