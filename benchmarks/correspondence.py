@@ -202,6 +202,9 @@ def bench_faust(methods, max_pairs, cfgs, cache):
                     p2p, info = {"pyfm": run_pyfm, "icp": run_icp}[method](paths[a], paths[b], None)
                 e = ev.errors(b, p2p[gt[a]], gt[b])
                 e_sym = ev.errors(b, p2p[gt[a]], sym[b])
+                print(f"  {label} {a}->{b}: {100 * e.mean():.2f} (mirrored truth {100 * e_sym.mean():.2f}) in "
+                      f"{info['match_s']:.2f} s{' reflected' if info['reflected'] is True else ''}",
+                      file=sys.stderr, flush=True)
                 flips += int(e_sym.mean() < e.mean())
                 errs.append(e)
                 rows.append(info)
@@ -227,6 +230,7 @@ def main():
         cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
         cfgs["ours, no kernel refinement"] = cfg.replace("match", kernel_refine=False)
         cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
+        cfgs["ours, reflection never"] = cfg.replace("match", reflection="never")
     if args.only:
         keep = set(args.only.split("|"))
         cfgs = {k: v for k, v in cfgs.items() if k in keep}

@@ -149,17 +149,16 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         C, p2p = _zoomout(s1, s2, C0, mc, timings, k_mid)
         reflected = map_reverses_orientation(p2p, s1.p.vertices, s1.p.faces, s2.p.vertices, s2.p.faces)
         d = _distortion(p2p, s1.p, s2.p, mc)
-        if reflected in hands and (reflected not in screened or d < screened[reflected][4]):
+        if reflected not in screened or d < screened[reflected][4]:
             screened[reflected] = (name, reflected, C, p2p, d)
+    if any(h in screened for h in hands):
+        screened = {h: c for h, c in screened.items() if h in hands}
     out = []
     for name, reflected, C, p2p, d in screened.values():
         if k_mid < mc.k_max:
             C, p2p = _zoomout(s1, s2, C, mc, timings)
             d = _distortion(p2p, s1.p, s2.p, mc)
         out.append((name, reflected, C, p2p, d))
-    if not out:
-        raise MumatchError(f"{s2.p.name} -> {s1.p.name}: no start gave a map of the requested handedness "
-                           f"(reflection={mc.reflection}); try --reflection auto.")
     return out
 
 
