@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import time
+
 import numpy as np
 import pytest
 
@@ -116,8 +118,10 @@ def test_mouse_over_vertex_places_markers_at_engine_correspondence(make_napari_v
     back = np.flatnonzero(imap == t)
     assert any(np.allclose(widget.markers.data[0], src_v[s]) for s in back)
 
-    # throttled: an immediate second move is skipped
+    # throttled: a move right after an update is skipped (set the last update to "now" so that a
+    # slow machine does not turn this into a timing test)
     before = widget.markers.data.copy()
+    widget._last = time.perf_counter() + 1.0
     widget._on_mouse(viewer, ray_event(src_layer, int(np.argmin(src_v[:, 0]))))
     np.testing.assert_array_equal(widget.markers.data, before)
 
