@@ -28,6 +28,7 @@ from .rigid import rigid_starts
 
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
 SCREEN_K = 40  # ZoomOut size at which the starts are compared
+RIGID_DECISIVE = 0.9  # rigid-fit residual ratio below which the better-aligned hand is taken
 
 
 class _Shape:
@@ -134,9 +135,11 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         if mc.w_orient > 0 or not reflected:  # without the orientation term eq. 5 has no handedness
             starts.append((f"spectral-{'mirror' if reflected else 'direct'}", reflected,
                            _intrinsic_start(s1, s2, mc, -1 if reflected else 1, timings)))
+    residuals = {}
     if mc.rigid_starts:
         t0 = time.perf_counter()
-        for p2p0, reflected, _ in rigid_starts(s1.p.vertices, s2.p.vertices):
+        for p2p0, reflected, res in rigid_starts(s1.p.vertices, s2.p.vertices):
+            residuals[reflected] = res
             if reflected in hands:
                 C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
                 starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
@@ -159,7 +162,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
             C, p2p = _zoomout(s1, s2, C, mc, timings)
             d = _distortion(p2p, s1.p, s2.p, mc)
         out.append((name, reflected, C, p2p, d))
-    return out
+    return out, residuals
 
 
 def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = None, descriptors=None,
@@ -198,10 +201,14 @@ def extrinsic_residual(p2p_21, vertices1, vertices2, reflected: bool) -> float:
     return float(np.sqrt(((x @ R.T - y) ** 2).sum(axis=1).mean()))
 
 
-def _choose_hand(best: dict, source, target, mc):
+def _choose_hand(best: dict, residuals: dict, source, target, mc):
     """Pick the direct or the mirror-image map.
 
-    A clearly lower distortion decides. When the two are within ``reflection_margin``
+    When the rigid alignments of the two hands differ clearly (residual ratio below
+    ``RIGID_DECISIVE``), the better-aligned hand is taken: mirror-image organs (left and
+    right molars) align far better with a reflection, and this is more reliable than
+    intrinsic distortion, which is nearly blind to reflections of near-symmetric shapes.
+    Otherwise a clearly lower distortion decides. When the two are within ``reflection_margin``
     (as for a near-symmetric object and its mirror, whose distortions are alike), the
     extrinsic fit decides if it clearly differs (mirror-image organs align far better
     with a reflection); otherwise the direct map is kept (a symmetric body matched
@@ -210,6 +217,10 @@ def _choose_hand(best: dict, source, target, mc):
     if len(best) == 1:
         return next(iter(best.values()))
     direct, mirror = best[False], best[True]
+    if len(residuals) == 2:
+        lo, hi = sorted(residuals.values())
+        if lo < RIGID_DECISIVE * hi:
+            return mirror if residuals[True] < residuals[False] else direct
     if mirror[4] < mc.reflection_margin * direct[4]:
         return mirror
     if direct[4] < mc.reflection_margin * mirror[4]:
@@ -226,13 +237,13 @@ def _match(source, target, config, descriptors, warn):
     describe = descriptors or (lambda p: p.descriptors)
     s1, s2 = _Shape(target, describe(target)), _Shape(source, describe(source))
     timings: dict[str, float] = {}
-    cands = _candidates(s1, s2, mc, timings)
+    cands, residuals = _candidates(s1, s2, mc, timings)
     best = {}
     for c in cands:
         if c[1] not in best or c[4] < best[c[1]][4]:
             best[c[1]] = c
     scores = {c[0]: float(c[4]) for c in cands}
-    chosen = _choose_hand(best, source, target, mc)
+    chosen = _choose_hand(best, residuals, source, target, mc)
     _, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
