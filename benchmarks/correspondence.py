@@ -231,6 +231,10 @@ def main():
         cfgs["ours, no kernel refinement"] = cfg.replace("match", kernel_refine=False)
         cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
         cfgs["ours, reflection never"] = cfg.replace("match", reflection="never")
+        cfgs["ours, k=30 no kernel"] = cfg.replace("match", k=30, kernel_refine=False)
+        cfgs["ours, k=30 no kernel dcomm"] = cfg.replace("match", k=30, kernel_refine=False, w_dcomm=1.0, w_lap=0.1)
+        cfgs["ours, k=30 no kernel dcomm no rigid"] = cfg.replace("match", k=30, kernel_refine=False, w_dcomm=1.0,
+                                                                  w_lap=0.1, rigid_starts=False)
     if args.only:
         keep = set(args.only.split("|"))
         cfgs = {k: v for k, v in cfgs.items() if k in keep}

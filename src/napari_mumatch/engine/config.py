@@ -89,6 +89,8 @@ class MatchConfig:
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))
     w_lap: float = param(0.01, "Weight of Laplacian commutativity in eq. 5.", (0.0, None))
     w_orient: float = param(1.0, "Weight of the orientation term (Ren et al. 2018) in eq. 5; 0 = off.", (0.0, None))
+    w_dcomm: float = param(0.0, "Weight of descriptor commutativity (Nogneng & Ovsjanikov 2017) in eq. 5; 0 = off.",
+                           (0.0, None))
     kernel_refine: bool = param(True, "Refine the functional map with the geodesic kernels of eqs. 6-11.")
     kernel_starts: int = param(0, "Eigenfunction signs flipped among the first ones to seed eq. 11 (2^n starts).",
                                (0, 6))

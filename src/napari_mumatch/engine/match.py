@@ -116,7 +116,8 @@ def _intrinsic_start(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
     t0 = time.perf_counter()
     ops = (s1.orient_ops(mc.k), s2.orient_ops(mc.k)) if mc.w_orient > 0 else None
     C = fm.fmap_least_squares(s1.desc, s2.desc, p1.evecs, p2.evecs, p1.mass, p2.mass, p1.evals, p2.evals, mc.k,
-                              w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops)
+                              w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops,
+                              w_dcomm=mc.w_dcomm)
     timings["fmap"] = timings.get("fmap", 0) + time.perf_counter() - t0
     if mc.kernel_refine:
         t0 = time.perf_counter()
