@@ -228,7 +228,7 @@ def main():
     cfgs = {"ours (full)": cfg}
     if args.variants:
         cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
-        cfgs["ours, no kernel refinement"] = cfg.replace("match", kernel_refine=False)
+        cfgs["ours, paper's k=8 + kernel refinement (eqs. 6-11)"] = cfg.replace("match", k=8, kernel_refine=True)
         cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
         cfgs["ours, reflection never"] = cfg.replace("match", reflection="never")
         cfgs["ours, k=30 no kernel"] = cfg.replace("match", k=30, kernel_refine=False)

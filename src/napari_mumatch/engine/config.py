@@ -83,7 +83,8 @@ class DescriptorConfig:
 class MatchConfig:
     """Correspondence: functional map, refinement, ZoomOut, product manifold filter."""
 
-    k: int = param(8, "Size k of the initial functional map of eq. 5 (the paper: 5 to 12, default 8).", (2, 100))
+    k: int = param(30, "Size k of the initial functional map of eq. 5. The paper uses 8 with the kernel refinement; "
+                   "30 without it is as accurate on TEETH and far better on FAUST (docs/benchmarks.md).", (2, 100))
     k_max: int = param(100, "Final size of the functional map after ZoomOut (<= spectral.n_eigen).", (4, 500))
     zoomout_step: int = param(1, "ZoomOut increment of the basis size per iteration.", (1, 50))
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))
@@ -91,7 +92,8 @@ class MatchConfig:
     w_orient: float = param(1.0, "Weight of the orientation term (Ren et al. 2018) in eq. 5; 0 = off.", (0.0, None))
     w_dcomm: float = param(0.0, "Weight of descriptor commutativity (Nogneng & Ovsjanikov 2017) in eq. 5; 0 = off.",
                            (0.0, None))
-    kernel_refine: bool = param(True, "Refine the functional map with the geodesic kernels of eqs. 6-11.")
+    kernel_refine: bool = param(False, "Refine the functional map with the geodesic kernels of eqs. 6-11 (the paper's "
+                                "step; off by default: with k=8 it flips symmetric bodies, see docs/benchmarks.md).")
     kernel_starts: int = param(0, "Eigenfunction signs flipped among the first ones to seed eq. 11 (2^n starts).",
                                (0, 6))
     rigid_starts: bool = param(True, "Also start from rigid alignments (principal axes + ICP, both hands); every "
