@@ -84,7 +84,7 @@ class MatchConfig:
     """Correspondence: functional map, refinement, ZoomOut, product manifold filter."""
 
     k: int = param(30, "Size k of the initial functional map of eq. 5. The paper uses 8 with the kernel refinement; "
-                   "30 without it is as accurate on TEETH and far better on FAUST (docs/benchmarks.md).", (2, 100))
+                   "30 without it is as accurate on TEETH and better on FAUST (docs/benchmarks.md). Capped at k_max / 2.", (2, 100))
     k_max: int = param(100, "Final size of the functional map after ZoomOut (<= spectral.n_eigen).", (4, 500))
     zoomout_step: int = param(1, "ZoomOut increment of the basis size per iteration.", (1, 50))
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))

@@ -65,8 +65,9 @@ def _check_pair(source: PreparedMesh, target: PreparedMesh, mc) -> list[str]:
             "geodesics.dense_max_vertices (e.g. --vertices 2000) and transfer the map to the full resolution."
         )
     k_avail = min(source.evecs.shape[1], target.evecs.shape[1])
-    if mc.k_max > k_avail or mc.k >= mc.k_max:
-        raise MumatchError(f"match.k={mc.k} and match.k_max={mc.k_max} need k < k_max <= the {k_avail} eigenpairs computed.")
+    if mc.k_max > k_avail:
+        raise MumatchError(f"match.k_max={mc.k_max} needs at least that many eigenpairs but {k_avail} were computed; "
+                           "raise spectral.n_eigen or lower match.k_max.")
     open_s, open_t = len(boundary_edges(source.faces)) > 0, len(boundary_edges(target.faces)) > 0
     if open_s != open_t:
         warnings.append(
@@ -232,7 +233,11 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc):
 
 
 def _match(source, target, config, descriptors, warn):
+    import dataclasses
+
     mc = config.match
+    # the initial map must leave room for ZoomOut: k is capped at half of k_max
+    mc = dataclasses.replace(mc, k=max(2, min(mc.k, mc.k_max // 2)))
     for w in _check_pair(source, target, mc):
         (warn or (lambda m: None))(w)
     describe = descriptors or (lambda p: p.descriptors)
