@@ -30,7 +30,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
                               SpinBox)
 
-from ._worker import Failed, guarded
+from ._runner import WorkerRunner
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
 
@@ -219,7 +219,7 @@ class _Run:
     n_vertices: int = 0
 
 
-class GroomWidget(Container):
+class GroomWidget(WorkerRunner, Container):
     """Surfaces from labels: groom the objects of a Labels layer into Surface layers."""
 
     def __init__(self, napari_viewer):
@@ -289,7 +289,6 @@ class GroomWidget(Container):
 
     def run(self, *_):
         """Start grooming the selected Labels layer in a worker thread."""
-        from napari.qt.threading import create_worker
         from napari.utils.notifications import show_error
 
         layer = self._layer.value
@@ -307,43 +306,15 @@ class GroomWidget(Container):
         data = layer.data[0] if layer.multiscale else layer.data
         spacing = tuple(float(s) for s in layer.scale)
         run = _Run(labels_name=layer.name, frame=labels_frame(layer), n_vertices=settings.n_vertices)
-        worker = create_worker(guarded, groom_surfaces(data, spacing, settings, run.stop), _start_thread=False)
-        run.worker = worker
-        worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
-        worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
-        worker.finished.connect(lambda run=run: self._on_finished(run))
-        self._run = run
-        self._progress.value = 0
-        self._status.value = "starting..."
-        self._sync_buttons()
-        worker.start()
-
-    def cancel(self, *_):
-        """Stop the running worker between labels; nothing of the run is added."""
-        run = self._run
-        if run is None:
-            return
-        run.cancelled = True
-        run.stop.set()
-        run.worker.quit()
-        self._status.value = "cancelling..."
-
-    def _on_progress(self, run: _Run, p: Progress):
-        if run is not self._run or run.cancelled:
-            return
-        self._progress.max = max(p.total, 1)
-        self._progress.value = p.done
-        self._status.value = p.text
+        self._launch(run, groom_surfaces(data, spacing, settings, run.stop))
 
     def _on_returned(self, run: _Run, result):
         from napari.layers import Layer
-        from napari.utils.notifications import show_error, show_info, show_warning
+        from napari.utils.notifications import show_info, show_warning
 
         if run.cancelled:
             return
-        if isinstance(result, Failed):
-            show_error(str(result.error))
-            self._status.value = str(result.error)
+        if self._failed(result):
             return
         for level, message in object_notices(result):
             (show_info if level == "info" else show_warning)(message)

@@ -27,7 +27,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
                               FloatSpinBox)
 
-from ._worker import Failed, guarded
+from ._runner import WorkerRunner
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
 
@@ -259,7 +259,7 @@ class _Run:
     reference: str = ""
 
 
-class MatchWidget(Container):
+class MatchWidget(WorkerRunner, Container):
     """Match to reference: correspondences of Surface layers to one of them, mean shape and variance."""
 
     def __init__(self, napari_viewer):
@@ -353,7 +353,6 @@ class MatchWidget(Container):
 
     def run(self, *_):
         """Start matching in a worker thread."""
-        from napari.qt.threading import create_worker
         from napari.utils.notifications import show_error
 
         ref = self._reference.value
@@ -369,42 +368,14 @@ class MatchWidget(Container):
             show_error(str(exc))
             return
         run = _Run(reference=ref.name)
-        worker = create_worker(guarded, match_surfaces(reference, meshes, config, run.stop), _start_thread=False)
-        run.worker = worker
-        worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
-        worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
-        worker.finished.connect(lambda run=run: self._on_finished(run))
-        self._run = run
-        self._progress.value = 0
-        self._status.value = "starting..."
-        self._sync_buttons()
-        worker.start()
-
-    def cancel(self, *_):
-        """Stop the running worker between pairs; nothing of the run is kept."""
-        run = self._run
-        if run is None:
-            return
-        run.cancelled = True
-        run.stop.set()
-        run.worker.quit()
-        self._status.value = "cancelling..."
-
-    def _on_progress(self, run: _Run, p: Progress):
-        if run is not self._run or run.cancelled:
-            return
-        self._progress.max = max(p.total, 1)
-        self._progress.value = p.done
-        self._status.value = p.text
+        self._launch(run, match_surfaces(reference, meshes, config, run.stop))
 
     def _on_returned(self, run: _Run, record):
-        from napari.utils.notifications import show_error, show_warning
+        from napari.utils.notifications import show_warning
 
         if run.cancelled:
             return
-        if isinstance(record, Failed):
-            show_error(str(record.error))
-            self._status.value = str(record.error)
+        if self._failed(record):
             return
         for name, message in record.result.failures.items():
             show_warning(f"{name}: {message}")
