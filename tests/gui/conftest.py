@@ -26,3 +26,13 @@ def mumatch_plugin():
     except KeyError:
         pm.register(npe2.PluginManifest.from_file(MANIFEST))
     return pm.get_manifest("napari-mumatch")
+
+
+def run_to_end(gen):
+    """Iterate a generator; return (yielded items, return value)."""
+    items = []
+    while True:
+        try:
+            items.append(next(gen))
+        except StopIteration as stop:
+            return items, stop.value

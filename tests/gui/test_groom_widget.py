@@ -23,6 +23,8 @@ from napari_mumatch._widgets.groom import (  # noqa: E402
 from napari_mumatch.engine.errors import CancelledError, ConfigError  # noqa: E402
 from napari_mumatch.engine.samples import cell_volume, ellipsoid_volume  # noqa: E402
 
+from .conftest import run_to_end
+
 SPACING = (2.0, 0.5, 0.5)
 TRANSLATE = (10.0, -7.0, 3.0)
 
@@ -31,16 +33,6 @@ TRANSLATE = (10.0, -7.0, 3.0)
 def ellipsoid():
     labels, spacing, _ = ellipsoid_volume((6.0, 5.0, 4.0), spacing=SPACING, margin=3)
     return labels, spacing
-
-
-def run_to_end(gen):
-    """Iterate a generator; return (yielded items, return value)."""
-    items = []
-    while True:
-        try:
-            items.append(next(gen))
-        except StopIteration as stop:
-            return items, stop.value
 
 
 # --------------------------------------------------------------------------- model

@@ -24,6 +24,8 @@ from napari_mumatch.engine.config import config_from_dict  # noqa: E402
 from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
 from napari_mumatch.engine.samples import ellipsoid_mesh  # noqa: E402
 
+from .conftest import run_to_end
+
 AXES = [(1.0, 0.7, 0.5), (1.15, 0.65, 0.45), (0.9, 0.8, 0.55)]
 SMALL = {"spectral": {"n_eigen": 40}, "descriptors": {"n_eigen": 40, "n_hks": 8, "n_wks": 8}}
 SETTINGS = MatchSettings(n_vertices=300, k_max=30)
@@ -37,15 +39,6 @@ def config(tmp_path):
 @pytest.fixture(scope="module")
 def meshes():
     return [ellipsoid_mesh(a, 3, name=f"egg{i}") for i, a in enumerate(AXES)]
-
-
-def run_to_end(gen):
-    items = []
-    while True:
-        try:
-            items.append(next(gen))
-        except StopIteration as stop:
-            return items, stop.value
 
 
 def engine_collection(meshes, config):

@@ -1,10 +1,12 @@
 """Matching two prepared meshes: the correspondence pipeline of paper section 3.2.
 
-:func:`match` runs, for one or two orientation hypotheses (direct and mirror image):
-the functional map of eq. 5 from descriptors, its refinement by geodesic kernels
-(eqs. 6-11), ZoomOut to ``k_max`` (eqs. 12-15) and the product manifold filter
-(section 3.2.3); it keeps the hypothesis with the lower geodesic distortion (eq. 19)
-and lifts the map to the vertices of the input files.
+:func:`match` builds a pool of starting maps: the functional map of eq. 5 from
+descriptors for the direct and the mirror hypothesis (optionally refined by the
+geodesic kernels of eqs. 6-11) and rigid alignments of both hands. Each start goes
+through ZoomOut (eqs. 12-15), its handedness is measured from the map, and the best
+map of each hand by geodesic distortion (eq. 19) is kept; :func:`_choose_hand`
+picks one, the product manifold filter (section 3.2.3) cleans it, and the map is
+lifted to the vertices of the input files.
 
 Internally shape "1" is the target and shape "2" the source, so that the pyFM-style
 point map ``p2p_21`` produced by each step sends every source vertex to a target
