@@ -23,6 +23,12 @@ contributions:
     - id: napari-mumatch.inspector_widget
       python_name: napari_mumatch._widgets.inspector:InspectorWidget
       title: Correspondence inspector
+    - id: napari-mumatch.analysis_widget
+      python_name: napari_mumatch._widgets.analysis:AnalysisWidget
+      title: Shape analysis
+    - id: napari-mumatch.morph_widget
+      python_name: napari_mumatch._widgets.morph:MorphWidget
+      title: Morph
   readers:
     - command: napari-mumatch.get_reader
       filename_patterns: ["*.ply", "*.obj", "*.off", "*.stl", "*.vtk", "*.vtp"]
@@ -46,6 +52,10 @@ contributions:
       display_name: Match to reference
     - command: napari-mumatch.inspector_widget
       display_name: Correspondence inspector
+    - command: napari-mumatch.analysis_widget
+      display_name: Shape analysis
+    - command: napari-mumatch.morph_widget
+      display_name: Morph
   menus:
     # Labels -> Surface layers is a layer-type conversion (NAP-6 contributable menu).
     napari/layers/layer_type:

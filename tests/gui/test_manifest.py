@@ -31,7 +31,7 @@ def test_contributions_point_at_declared_commands(manifest):
     [reader] = c.readers
     [writer] = c.writers
     assert {reader.command, writer.command} | {w.command for w in c.widgets} <= ids
-    assert len(c.widgets) == 3
+    assert len(c.widgets) == 5
     assert {s.command for s in c.sample_data} <= ids
     assert sorted(reader.filename_patterns) == sorted(f"*{s}" for s in (".ply", ".obj", ".off", ".stl", ".vtk", ".vtp"))
     assert [str(t) for t in writer.layer_types] == ["surface"] and writer.filename_extensions == [".ply", ".obj"]
