@@ -178,3 +178,25 @@ def test_cancel_adds_nothing(viewer_widget, qtbot):
     qtbot.wait(300)  # any late signal from the worker would land here
     assert surfaces(viewer) == []
     assert widget._status.value == "cancelled." and widget._run_btn.enabled and not widget._cancel_btn.enabled
+
+
+def test_surface_layers_are_built_in_the_worker(viewer_widget, ellipsoid, qtbot, monkeypatch):
+    """The worker builds the layer-data tuples; the main thread only adds the finished layers."""
+    from napari_mumatch._widgets import groom as groom_module
+
+    viewer, widget = viewer_widget
+    labels, spacing = ellipsoid
+    viewer.add_labels(labels, scale=spacing, name="egg")
+    widget._n.value = 300
+    threads, added = [], []
+    real = groom_module.surface_layer_data
+    monkeypatch.setattr(groom_module, "surface_layer_data",
+                        lambda *a, **k: threads.append(threading.get_ident()) or real(*a, **k))
+    original = widget._add_one
+    monkeypatch.setattr(widget, "_add_one", lambda item: added.append(item) or original(item))
+    widget.run()
+    qtbot.waitUntil(lambda: not widget.running, timeout=30000)
+    assert threads and threading.main_thread().ident not in threads
+    [((v, f), meta, kind)] = added
+    assert kind == "surface" and v.shape[1] == 3 and meta["name"] == "egg label 1"
+    assert widget._status.value == "1 surface(s) from 1 label(s)."

@@ -14,6 +14,7 @@ pytest.importorskip("magicgui")
 
 from napari_mumatch._widgets.inspector import (  # noqa: E402
     InspectorWidget,
+    RayPicker,
     corresponding_vertex,
     inverse_map,
     markers_for,
@@ -59,6 +60,34 @@ def test_transferred_values_follow_the_map():
     fs, ft = transferred_values(src, np.array([2, 0, 1, 2]))
     np.testing.assert_allclose(fs, [0, 0.5, 1])
     np.testing.assert_allclose(ft, [1, 0, 0.5, 1])
+
+
+def test_ray_picker_finds_the_first_triangle_along_the_line():
+    # two parallel unit squares (two triangles each) at z = 0 and z = 2, seen along -z and +z
+    sq = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    v = np.vstack([sq, sq + [0, 0, 2]])
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    picker = RayPicker(v, f)
+    assert picker.triangle([0.8, 0.2, 5.0], [0, 0, -1]) == 2  # from above: the upper square first
+    assert picker.triangle([0.8, 0.2, 1.0], [0, 0, -1]) == 2  # a line, not a half-line: origin between
+    assert picker.triangle([0.8, 0.2, 1.0], [0, 0, 1]) == 0  # from below: the lower square first
+    assert picker.triangle([0.2, 0.8, 5.0], [0, 0, -3]) == 3  # unnormalised direction, other triangle
+    assert picker.triangle([1.5, 0.5, 5.0], [0, 0, -1]) is None  # misses
+    assert picker.pick([0.9, 0.95, 5.0], [0, 0, -1]) == 6  # corner nearest to the line
+    assert picker.pick([0.05, 0.9, -3.0], [0, 0, 1]) == 3
+    # agrees with a brute-force check on a closed mesh, from random outside points towards the centre
+    m = ellipsoid_mesh((1.0, 0.7, 0.5), 3)
+    picker = RayPicker(m.vertices, m.faces)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        o = rng.normal(size=3) * 3
+        vertex = picker.pick(o, -o)
+        assert vertex is not None
+        d = -o / np.linalg.norm(o)
+        dist = np.linalg.norm(np.cross(m.vertices - o, d), axis=1)
+        near = np.flatnonzero(dist < 0.2)
+        front = near[np.argmin((m.vertices[near] - o) @ d)]  # the near side of the surface
+        assert np.linalg.norm(m.vertices[vertex] - m.vertices[front]) < 0.3
 
 
 @pytest.fixture(scope="module")
@@ -141,3 +170,33 @@ def test_colour_toggle_transfers_the_function(make_napari_viewer, record):
     assert np.corrcoef(fs, ft[imap])[0, 1] > 0.9
     widget._colour.value = False
     assert np.all(viewer.layers["inspect tgt"].vertex_values == 1)
+
+
+def test_throttled_move_is_answered_later(make_napari_viewer, record, qtbot):
+    """A move inside the throttle interval is not dropped: the last one is answered when it ends."""
+    viewer = make_napari_viewer()
+    widget = InspectorWidget(viewer)
+    widget.show_pair(record.key, "tgt")
+    src_layer = viewer.layers["inspect ref"]
+    src_v = record.inputs["ref"].vertices
+    a, b = int(np.argmax(src_v[:, 0])), int(np.argmin(src_v[:, 0]))
+    widget._last = 0.0
+    widget._on_mouse(viewer, ray_event(src_layer, a))
+    np.testing.assert_allclose(widget.markers.data[0], src_v[a])
+    widget._on_mouse(viewer, ray_event(src_layer, b))  # right after: throttled...
+    np.testing.assert_allclose(widget.markers.data[0], src_v[a])
+    qtbot.waitUntil(lambda: np.allclose(widget.markers.data[0], src_v[b]), timeout=2000)  # ...then answered
+
+
+def test_show_button_needs_a_pair(make_napari_viewer, record):
+    viewer = make_napari_viewer()
+    saved = dict(RECORDS)
+    RECORDS.clear()  # no match run yet (other test modules may have left records)
+    try:
+        widget = InspectorWidget(viewer)
+        assert not widget._show_btn.enabled and "first" in widget._show_btn.tooltip
+        assert all(w.tooltip for w in widget)
+    finally:
+        RECORDS.update(saved)
+    widget._refresh_btn.changed.emit(True)
+    assert widget._show_btn.enabled

@@ -268,3 +268,114 @@ def test_widgets_open_from_plugin_menu(make_napari_viewer, name, cls):
     viewer = make_napari_viewer()
     _, widget = viewer.window.add_plugin_dock_widget("napari-mumatch", name)
     assert type(widget).__name__ == cls
+
+
+# --------------------------------------------------------------------------- polish and responsiveness
+
+
+@pytest.fixture(params=["direct", "plugin"])
+def any_widget(request, make_napari_viewer, viewer_widget):
+    """The widget made directly, or by napari from the manifest (which hands it proxied layers)."""
+    if request.param == "direct":
+        return viewer_widget
+    viewer = make_napari_viewer()
+    _, widget = viewer.window.add_plugin_dock_widget("napari-mumatch", "Match to reference")
+    return viewer, widget
+
+
+def names(layers):
+    return [la.name for la in layers]
+
+
+def test_target_selection_survives_unrelated_layer_changes(any_widget, meshes):
+    viewer, widget = any_widget
+    a, b, c = add_eggs(viewer, meshes)
+    assert names(widget._targets.value) == ["egg1", "egg2"]
+    widget._targets.value = [t for t in widget._targets.value if t.name == "egg2"]  # the user deselects egg1
+    viewer.add_image(np.zeros((8, 8)), name="unrelated")
+    viewer.layers.remove("unrelated")
+    viewer.add_points(np.zeros((1, 3)), name="points")
+    assert names(widget._targets.value) == ["egg2"] and widget._reference.value.name == "egg0"
+    viewer.add_surface((meshes[1].vertices + 5, meshes[1].faces), name="d")  # a new surface: selected
+    assert names(widget._targets.value) == ["egg2", "d"]
+    viewer.layers.remove(c)
+    assert names(widget._targets.value) == ["d"]
+    widget.reset_choices()  # napari calls this too on layer events: idempotent
+    assert names(widget._targets.value) == ["d"]
+    widget._reference.value = widget._targets.value[0]  # the new reference leaves the targets, the old one joins them
+    assert names(widget._targets.value) == ["egg0"]
+
+
+def test_advanced_section_collapses_and_expands(viewer_widget, qtbot):
+    viewer, widget = viewer_widget
+    viewer.window.show()
+    box = widget._collapsible
+    content = box.content()
+    assert type(box).__name__ == "QCollapsible" and widget._advanced.native.parent() is content
+    qtbot.wait(50)
+    assert not widget.advanced_visible and content.height() == 0  # collapsed by default
+    widget.set_advanced_visible(True)
+    qtbot.waitUntil(lambda: content.height() > 0.5 * widget._advanced.native.sizeHint().height(), timeout=3000)
+    assert widget.advanced_visible and widget._k.native.isVisibleTo(widget.native)
+    box.toggleButton().click()  # the user's click (animated)
+    qtbot.waitUntil(lambda: content.height() == 0, timeout=3000)
+    assert not widget.advanced_visible
+    box.toggleButton().click()
+    qtbot.waitUntil(lambda: content.height() > 0, timeout=3000)
+    assert widget.advanced_visible
+    assert box.toggleButton().toolTip() and box.toolTip()
+
+
+def test_buttons_say_why_they_are_disabled(viewer_widget, meshes):
+    viewer, widget = viewer_widget
+    assert not widget._run_btn.enabled and "two Surface layers" in widget._run_btn.tooltip
+    assert not widget._export_btn.enabled and "first" in widget._export_btn.tooltip
+    add_eggs(viewer, meshes)
+    assert widget._run_btn.enabled and "background" in widget._run_btn.tooltip
+
+
+def test_result_layers_are_computed_in_the_worker(viewer_widget, meshes, qtbot, monkeypatch):
+    """The main thread only adds finished layers: the mean shape's arrays and the aligned shapes (GPA)
+    are computed in the worker thread, and the layers arrive one per event-loop turn."""
+    import threading
+
+    from napari_mumatch._widgets import match as match_module
+
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    widget._show_aligned.value = True
+    threads = {}
+    for name in ("mean_shape_layer_data", "aligned_shapes"):
+        def spy(*a, _f=getattr(match_module, name), _n=name, **k):
+            threads.setdefault(_n, set()).add(threading.get_ident())
+            return _f(*a, **k)
+        monkeypatch.setattr(match_module, name, spy)
+    added = []
+    original = widget._add_one
+    monkeypatch.setattr(widget, "_add_one", lambda item: added.append(item) or original(item))
+    run_widget(widget, qtbot)
+    main = threading.main_thread().ident
+    assert threads and all(main not in ids for ids in threads.values())
+    assert len(added) == 4  # 3 aligned + the mean, each a finished (data, meta, kind) tuple
+    (v, f, std), meta, kind = added[-1]
+    assert kind == "surface" and isinstance(std, np.ndarray) and std.shape == (len(v),)
+    np.testing.assert_allclose(std, widget.record.result.std)
+    assert meta["contrast_limits"] == (0.0, pytest.approx(std.max()))
+
+
+def test_legend_has_units_and_a_colorbar(viewer_widget, meshes, qtbot):
+    from napari_mumatch._widgets.match import colorbar_rgba, legend_text
+
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    run_widget(widget, qtbot)
+    layer = widget.mean_layer
+    hi = layer.contrast_limits[1]
+    assert widget._legend.value == legend_text(layer.contrast_limits, "pixel")
+    assert f"{hi:.3g} (bright) pixel" in widget._legend.value
+    pix = widget._colorbar.native.pixmap()
+    assert pix is not None and not pix.isNull() and pix.width() > pix.height()
+    bar = colorbar_rgba(layer.colormap, width=50, height=4)
+    assert bar.shape == (4, 50, 4)
+    np.testing.assert_array_equal(bar[0, 0, :3], np.round(255 * layer.colormap.map([0.0])[0, :3]))
+    assert bar[0, -1, :3].sum() > bar[0, 0, :3].sum() + 300  # magma: dark to bright

@@ -5,11 +5,39 @@ A widget that mixes in :class:`WorkerRunner` has ``_progress`` (ProgressBar), ``
 ``_sync_buttons()``, ``_on_returned(run, result)`` and ``_on_finished(run)``. The worker
 runs a generator (wrapped by :func:`._worker.guarded`) that yields progress objects with
 ``done``, ``total`` and ``text``; layers are only touched in the callbacks, on the main thread.
+
+Responsiveness: the worker computes everything, including the layer-data tuples
+(arrays, colours, contrast limits); the main thread only creates and adds the layers,
+one per event-loop turn (:meth:`WorkerRunner.add_layers_stepwise`), because adding one
+napari layer costs tens of milliseconds (its vispy visual, layer list, controls) and
+adding eight in one callback froze the window for about a second (benchmarks/napari_gui.py).
 """
 
 from __future__ import annotations
 
+import importlib
+
 from ._worker import Failed, guarded
+
+# Modules the workers use, imported lazily by the engine. Imported by a worker thread they hold
+# the GIL while their extension libraries load (vtk through pyvista: seconds), which froze the Qt
+# thread mid-run (benchmarks/napari_gui.py); so the widgets import them when they are created.
+GROOM_MODULES = ("napari_mumatch.engine.grooming", "napari_mumatch.engine.resample", "skimage.measure",
+                 "pymeshfix", "igl", "pyvista", "pyacvd")
+MATCH_MODULES = ("napari_mumatch.engine.cache", "napari_mumatch.engine.prepare", "napari_mumatch.engine.match",
+                 "napari_mumatch.engine.collection", "napari_mumatch.engine.procrustes", "robust_laplacian",
+                 "potpourri3d", "cholespy", "threadpoolctl", "lapjv", "platformdirs", "scipy.optimize")
+
+
+def preload(modules) -> list[str]:
+    """Import ``modules`` now (those that are installed); returns the ones that are not."""
+    missing = []
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    return missing
 
 
 class WorkerRunner:
@@ -55,3 +83,42 @@ class WorkerRunner:
         show_error(str(result.error))
         self._status.value = str(result.error)
         return True
+
+    # ------------------------------------------------------------- adding finished layers
+
+    @property
+    def adding(self) -> bool:
+        """True while finished layers are still being added (see :meth:`add_layers_stepwise`)."""
+        return getattr(self, "_pending", None) is not None
+
+    def add_layers_stepwise(self, layer_data, done=None):
+        """Add precomputed ``(data, meta, kind)`` tuples one per event-loop turn; then call ``done(layers)``.
+
+        A tuple may also be a callable returning one (evaluated when its turn comes,
+        e.g. to remove an old layer first). Nothing is computed here: the tuples
+        come finished from the worker.
+        """
+        from qtpy.QtCore import QTimer
+
+        self._pending = list(layer_data)
+        added = []
+
+        def step():
+            if not self._pending:
+                if done is not None:
+                    done(added)
+                self._pending = None  # only now: `adding` stays True until done() has run
+                self._sync_buttons()
+                return
+            item = self._pending.pop(0)
+            added.append(self._add_one(item() if callable(item) else item))
+            QTimer.singleShot(0, step)
+
+        self._sync_buttons()
+        QTimer.singleShot(0, step)
+
+    def _add_one(self, item):
+        from napari.layers import Layer
+
+        data, meta, kind = item
+        return self._viewer.add_layer(Layer.create(data, meta, kind))

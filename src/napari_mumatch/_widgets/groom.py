@@ -7,9 +7,10 @@ The work is done by :func:`.engine.grooming.groom_labels` and
   generator yielding :class:`Progress` and returning the groomed objects),
   :func:`surface_layer_data`, :func:`labels_frame`, :func:`object_notices`;
 - :class:`GroomWidget`, a magicgui container that only wires those to the
-  viewer: the generator runs in a ``napari.qt.threading`` worker and layers are
-  added on the main thread when it returns, all at once (so a cancelled run
-  adds nothing).
+  viewer: the generator runs in a ``napari.qt.threading`` worker, which also
+  builds the layer-data tuples (:func:`groom_layer_data`); when it returns, the
+  main thread only adds the finished layers, one per event-loop turn (a
+  cancelled run returns nothing, so it adds nothing).
 
 Coordinates: the groomed vertices are already physical (``index * spacing``,
 spacing = the Labels layer's ``scale``), so each Surface gets scale 1 and the
@@ -30,7 +31,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
                               SpinBox)
 
-from ._runner import WorkerRunner
+from ._runner import GROOM_MODULES, WorkerRunner, preload
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
 
@@ -200,6 +201,16 @@ def surface_layer_data(obj, labels_name: str, frame: dict, n_vertices: int = 0) 
     return (obj.mesh.vertices, obj.mesh.faces), meta, "surface"
 
 
+def groom_layer_data(gen, labels_name: str, frame: dict, n_vertices: int = 0):
+    """Run a :func:`groom_surfaces` generator; return ``(objects, layer-data tuples)``.
+
+    Also a generator (progress passes through), so that the layer data is built in
+    the worker thread and the main thread only adds finished layers.
+    """
+    objects = yield from gen
+    return objects, [surface_layer_data(o, labels_name, frame, n_vertices) for o in objects if o.has_mesh]
+
+
 def object_notices(objects) -> list[tuple[str, str]]:
     """(level, one-line message) for every object that is not plainly "ok"; level is "info" or "warning"."""
     return [("info" if o.status == "empty" else "warning", o.message)
@@ -223,6 +234,7 @@ class GroomWidget(WorkerRunner, Container):
     """Surfaces from labels: groom the objects of a Labels layer into Surface layers."""
 
     def __init__(self, napari_viewer):
+        preload(GROOM_MODULES)
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self._layer = ComboBox(label="Labels layer", choices=self._labels_choices,
@@ -277,13 +289,15 @@ class GroomWidget(WorkerRunner, Container):
         self._sync_buttons()
 
     def _sync_buttons(self):
-        running = self._run is not None
-        self._run_btn.enabled = not running and self._layer.value is not None
-        self._cancel_btn.enabled = running
+        self._run_btn.enabled = not self.running and self._layer.value is not None
+        self._run_btn.tooltip = ("Make one Surface layer per label." if self._layer.value is not None
+                                 else "Add or open a 3D Labels layer first.")
+        self._cancel_btn.enabled = self._run is not None
 
     @property
     def running(self) -> bool:
-        return self._run is not None
+        """True from Run until the last surface of the run has been added."""
+        return self._run is not None or self.adding
 
     # ------------------------------------------------------------- running
 
@@ -306,22 +320,22 @@ class GroomWidget(WorkerRunner, Container):
         data = layer.data[0] if layer.multiscale else layer.data
         spacing = tuple(float(s) for s in layer.scale)
         run = _Run(labels_name=layer.name, frame=labels_frame(layer), n_vertices=settings.n_vertices)
-        self._launch(run, groom_surfaces(data, spacing, settings, run.stop))
+        self._launch(run, groom_layer_data(groom_surfaces(data, spacing, settings, run.stop), run.labels_name,
+                                           run.frame, run.n_vertices))
 
     def _on_returned(self, run: _Run, result):
-        from napari.layers import Layer
         from napari.utils.notifications import show_info, show_warning
 
         if run.cancelled:
             return
         if self._failed(result):
             return
-        for level, message in object_notices(result):
+        objects, made = result
+        for level, message in object_notices(objects):
             (show_info if level == "info" else show_warning)(message)
-        made = [surface_layer_data(o, run.labels_name, run.frame, run.n_vertices) for o in result if o.has_mesh]
-        for data, meta, kind in made:
-            self._viewer.add_layer(Layer.create(data, meta, kind))
-        self._status.value = f"{len(made)} surface(s) from {len(result)} label(s)."
+        self._status.value = f"adding {len(made)} surface(s)..."
+        self.add_layers_stepwise(made, done=lambda layers, n=len(objects): setattr(
+            self._status, "value", f"{len(layers)} surface(s) from {n} label(s)."))
 
     def _on_finished(self, run: _Run):
         if run is not self._run:

@@ -10,7 +10,15 @@ the correspondence's ``input_map``, target -> reference through
 :func:`inverse_map` (a preimage, or the nearest vertex that has one).
 
 Plain functions (no Qt): :func:`inverse_map`, :func:`corresponding_vertex`,
-:func:`markers_for`, :func:`pick_vertex`, :func:`transferred_values`.
+:func:`markers_for`, :class:`RayPicker`, :func:`pick_vertex`, :func:`transferred_values`.
+
+Speed (benchmarks/napari_gui.py, 20,000-vertex pair): napari's own
+``Surface.get_value`` along a ray took ~80 ms per surface (it projects every
+triangle), so :class:`RayPicker` keeps each surface's triangle edges and runs
+one vectorised Moller-Trumbore test per move (a few ms); the markers are moved
+in place (two points) instead of replacing the Points layer's data, and mouse
+moves are throttled to one update per ``THROTTLE_S`` with a trailing update, so
+the last position is always answered.
 """
 
 from __future__ import annotations
@@ -69,25 +77,88 @@ def markers_for(vertex: int, side: str, correspondence, source_vertices, target_
     return np.asarray(source_vertices, dtype=np.float64)[s], np.asarray(target_vertices, dtype=np.float64)[t] + offset
 
 
-def pick_vertex(layer, position, view_direction, dims_displayed) -> Optional[int]:
+class RayPicker:
+    """The first triangle of a mesh along a line, and the vertex of it nearest to the line.
+
+    Parameters
+    ----------
+    vertices : (n, 3) array
+    faces : (m, 3) int array
+    """
+
+    def __init__(self, vertices, faces):
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        tri = self.vertices[self.faces]
+        self._v0 = tri[:, 0]
+        self._e1 = tri[:, 1] - tri[:, 0]
+        self._e2 = tri[:, 2] - tri[:, 0]
+        # a bounding sphere per triangle: only triangles whose sphere the line crosses are tested
+        self._centre = tri.mean(axis=1)
+        self._radius2 = np.max(np.sum((tri - self._centre[:, None]) ** 2, axis=2), axis=1) * (1 + 1e-9)
+
+    def triangle(self, origin, direction) -> Optional[int]:
+        """Index of the triangle hit first along ``direction`` by the line through ``origin``, or None.
+
+        The whole line counts (the mouse position is inside the scene, not at the
+        camera); "first" is the smallest line parameter, i.e. nearest the viewer.
+        """
+        o = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        rel = self._centre - o
+        along = rel @ d
+        near = np.flatnonzero(np.einsum("ij,ij->i", rel, rel) - along * along <= self._radius2)
+        if near.size == 0:
+            return None
+        # Moller-Trumbore on the candidates (the line, not a half-line: t may be negative)
+        e1, e2 = self._e1[near], self._e2[near]
+        p = np.cross(d, e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        ok = np.abs(det) > 1e-12 * max(float(np.abs(det).max()), 1e-300)
+        inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
+        s = o - self._v0[near]
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        v = (q @ d) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1)
+        if not hit.any():
+            return None
+        t = np.einsum("ij,ij->i", q[hit], e2[hit]) * inv[hit]
+        return int(near[np.flatnonzero(hit)[np.argmin(t)]])
+
+    def pick(self, origin, direction) -> Optional[int]:
+        """The vertex, of the first triangle hit, nearest to the line; None when the line misses."""
+        f = self.triangle(origin, direction)
+        if f is None:
+            return None
+        d = np.asarray(direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        corners = self.faces[f]
+        rel = self.vertices[corners] - np.asarray(origin, dtype=np.float64)
+        dist = np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
+        return int(corners[np.argmin(dist)])
+
+
+def data_ray(layer, position, view_direction) -> tuple[np.ndarray, np.ndarray]:
+    """A world-coordinate mouse ray in the layer's data coordinates (public ``world_to_data`` only)."""
+    p = np.asarray(position, dtype=np.float64)
+    a = np.asarray(layer.world_to_data(p), dtype=np.float64)[-3:]
+    b = np.asarray(layer.world_to_data(p + np.asarray(view_direction, dtype=np.float64)), dtype=np.float64)[-3:]
+    return a, b - a
+
+
+def pick_vertex(layer, position, view_direction, dims_displayed, picker: Optional[RayPicker] = None) -> Optional[int]:
     """The vertex of a Surface layer under a 3D mouse ray (world coordinates), or None.
 
-    ``layer.get_value`` gives the triangle hit first along the ray; of its
-    three corners the one nearest to the ray (in data coordinates) is returned.
+    The first triangle along the ray (:class:`RayPicker`; pass ``picker`` to
+    reuse its precomputed edges), then the corner nearest to the ray.
     """
     if view_direction is None or dims_displayed is None or len(dims_displayed) != 3:
         return None
-    value = layer.get_value(position, view_direction=view_direction, dims_displayed=list(dims_displayed),
-                            world=True)
-    if not isinstance(value, tuple) or value[1] is None:
-        return None
-    corners = np.asarray(layer.faces)[int(value[1])]
-    p = np.asarray(layer.world_to_data(position), dtype=np.float64)[-3:]
-    d = np.asarray(layer._world_to_data_ray(view_direction), dtype=np.float64)[-3:]
-    d /= np.linalg.norm(d)
-    rel = np.asarray(layer.vertices, dtype=np.float64)[corners][:, -3:] - p
-    dist = np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
-    return int(corners[np.argmin(dist)])
+    picker = picker if picker is not None else RayPicker(np.asarray(layer.vertices)[:, -3:], layer.faces)
+    origin, direction = data_ray(layer, position, view_direction)
+    return picker.pick(origin, direction)
 
 
 def transferred_values(source_vertices, inverse) -> tuple[np.ndarray, np.ndarray]:
@@ -110,6 +181,8 @@ class InspectorWidget(Container):
     def __init__(self, napari_viewer):
         self._viewer = napari_viewer
         self._last = 0.0
+        self._pending_ray, self._flush_armed = None, False
+        self._pickers = (None, None)
         self.pair = None  # (record, target name) shown
         self._pair = ComboBox(label="Pair", choices=self._pair_choices,
                               tooltip="A reference -> target pair from a 'Match to reference' run.")
@@ -126,13 +199,18 @@ class InspectorWidget(Container):
         self._colour.changed.connect(lambda *_: self._apply_colour())
         napari_viewer.mouse_move_callbacks.append(self._on_mouse)
         napari_viewer.mouse_drag_callbacks.append(self._on_mouse)
+        self.reset_choices()
 
     def _pair_choices(self, _widget=None):
         return [(f"{rec.reference} -> {t}", (key, t)) for key, rec in RECORDS.items() for t in rec.targets]
 
     def reset_choices(self, *_):
         super().reset_choices()
-        self._show_btn.enabled = self._pair.value is not None
+        have = self._pair.value is not None
+        self._show_btn.enabled = have
+        self._show_btn.tooltip = ("Add the two surfaces side by side (target shifted along x) and the linked "
+                                  "markers; 3D view." if have else "Run 'Match to reference' first, then "
+                                                                   "Refresh pairs.")
 
     def _replace(self, layer):
         if layer.name in self._viewer.layers:
@@ -156,9 +234,11 @@ class InspectorWidget(Container):
         self.source_layer = self._replace(Surface((src.vertices, src.faces), name=f"inspect {src.name}"))
         self.target_layer = self._replace(Surface((tgt.vertices, tgt.faces), name=f"inspect {tgt.name}",
                                                   translate=tuple(self.offset)))
-        self.markers = self._replace(Points(np.zeros((2, 3)), name="correspondence markers", size=
-                                            0.03 * float(np.ptp(src.vertices, axis=0).max()),
-                                            face_color=["cyan", "magenta"], visible=False))
+        self.markers = self._replace(Points(np.zeros((2, 3)), name="correspondence markers",
+                                            size=0.1 * float(np.ptp(src.vertices, axis=0).max()),
+                                            face_color=["cyan", "magenta"], border_color="white",
+                                            shading="spherical", visible=False))
+        self._pickers = (RayPicker(src.vertices, src.faces), RayPicker(tgt.vertices, tgt.faces))
         self.pair = (record, target)
         self._viewer.dims.ndisplay = 3
         self._apply_colour()
@@ -175,27 +255,52 @@ class InspectorWidget(Container):
                 layer.vertex_values = np.ones(len(layer.vertices))
 
     def _on_mouse(self, viewer, event):
+        """Answer a mouse move or click: at most one update per THROTTLE_S, the last move always answered."""
         if self.pair is None:
             return
-        now = time.perf_counter()
-        if now - self._last < THROTTLE_S and getattr(event, "type", "") != "mouse_press":
+        ray = (tuple(event.position), getattr(event, "view_direction", None), getattr(event, "dims_displayed", None))
+        wait = THROTTLE_S - (time.perf_counter() - self._last)
+        if wait > 0 and getattr(event, "type", "") != "mouse_press":
+            self._pending_ray = ray
+            if not self._flush_armed:
+                from qtpy.QtCore import QTimer
+
+                self._flush_armed = True
+                QTimer.singleShot(int(1000 * wait) + 1, self._flush)
             return
-        self._last = now
-        for side, layer in (("source", self.source_layer), ("target", self.target_layer)):
-            if layer not in viewer.layers:
+        self._pending_ray = None
+        self.answer(*ray)
+
+    def _flush(self):
+        self._flush_armed = False
+        ray, self._pending_ray = self._pending_ray, None
+        if ray is not None and self.pair is not None:
+            self.answer(*ray)
+
+    def answer(self, position, view_direction, dims_displayed) -> Optional[tuple[int, str]]:
+        """Move the markers for a mouse ray; returns ``(vertex, side)`` under the cursor, or None."""
+        self._last = time.perf_counter()
+        for side, layer, picker in (("source", self.source_layer, self._pickers[0]),
+                                    ("target", self.target_layer, self._pickers[1])):
+            if layer not in self._viewer.layers or not layer.visible:
                 continue
-            vertex = pick_vertex(layer, event.position, getattr(event, "view_direction", None),
-                                 getattr(event, "dims_displayed", None))
+            vertex = pick_vertex(layer, position, view_direction, dims_displayed, picker)
             if vertex is not None:
                 self.update_markers(vertex, side)
-                return
+                return vertex, side
+        return None
 
     def update_markers(self, vertex: int, side: str):
         """Put the markers at ``vertex`` (on ``side``) and its corresponding vertex."""
         s, t = markers_for(vertex, side, self.correspondence, self.source_vertices, self.target_vertices,
                            self.inverse, self.offset)
-        self.markers.data = np.stack([s, t])
-        self.markers.visible = True
+        # In place and refresh() (napari's way for edited data): replacing `data` re-derives the
+        # layer's dims and features every time, several times slower for the same two points;
+        # the thumbnail and highlight of two markers need no update on every move.
+        self.markers.data[:] = np.stack([s, t])
+        self.markers.refresh(thumbnail=False, highlight=False)
+        if not self.markers.visible:
+            self.markers.visible = True
         other = corresponding_vertex(vertex, side, self.correspondence.input_map, self.inverse)
         sv, tv = (vertex, other) if side == "source" else (other, vertex)
         self._status.value = f"reference vertex {sv} <-> target vertex {tv}"

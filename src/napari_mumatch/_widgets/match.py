@@ -7,8 +7,10 @@ Two parts, as in :mod:`.groom`:
   :class:`MatchRecord`), :func:`mean_shape_layer_data`,
   :func:`aligned_layer_data`, :func:`export_paths`, :func:`export_results`;
 - :class:`MatchWidget`, a magicgui container wiring them to the viewer: the
-  generator runs in a ``napari.qt.threading`` worker, which never touches layers;
-  the mean-shape layer is added on the main thread when it returns.
+  generator runs in a ``napari.qt.threading`` worker, which never touches layers
+  but also builds the result layers' data (:func:`match_layer_data`: mean shape,
+  its colours' contrast limits, aligned individuals); when it returns, the main
+  thread only adds those finished layers, one per event-loop turn.
 
 Results are kept on the widget (``widget.record``) and in the module registry
 :data:`RECORDS` (key stored in the reference layer's ``metadata["mumatch"]``,
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import threading
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -27,7 +30,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
                               FloatSpinBox)
 
-from ._runner import WorkerRunner
+from ._runner import GROOM_MODULES, MATCH_MODULES, WorkerRunner, preload
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
 
@@ -205,6 +208,52 @@ def aligned_layer_data(record: MatchRecord, reference_layer=None) -> list[tuple]
              "surface") for name, shape in zip(record.result.names, aligned_shapes(record.result))]
 
 
+@dataclass(frozen=True)
+class LayerFrame:
+    """What the result layers take from the reference layer (read on the main thread, used in the worker)."""
+
+    scale: tuple
+    translate: tuple
+    units: Optional[tuple] = None
+
+
+def layer_frame(layer) -> Optional[LayerFrame]:
+    """The reference layer's scale, translate and units, or None for no layer."""
+    if layer is None:
+        return None
+    units = getattr(layer, "units", None)
+    return LayerFrame(tuple(float(x) for x in layer.scale), tuple(float(x) for x in layer.translate),
+                      None if units is None else tuple(str(u) for u in units))
+
+
+def result_layer_data(record: MatchRecord, frame=None, show_aligned: bool = False) -> list[tuple]:
+    """Layer-data tuples of a finished run: the aligned individuals (when asked), then the mean shape."""
+    aligned = aligned_layer_data(record, frame) if show_aligned else []
+    return aligned + [mean_shape_layer_data(record, frame)]
+
+
+def match_layer_data(gen, frame=None, show_aligned: bool = False):
+    """Run a :func:`match_surfaces` generator; return ``(record, result_layer_data(...))``.
+
+    A generator too (progress passes through), so that the result layers are
+    computed in the worker thread and the main thread only adds them.
+    """
+    record = yield from gen
+    return record, result_layer_data(record, frame, show_aligned)
+
+
+def colorbar_rgba(colormap, width: int = 160, height: int = 12) -> np.ndarray:
+    """A ``(height, width, 4)`` uint8 image of ``colormap`` (a napari Colormap) from low (left) to high."""
+    rgba = np.asarray(colormap.map(np.linspace(0.0, 1.0, width)), dtype=np.float64)
+    return np.ascontiguousarray(np.broadcast_to((255 * rgba).round().astype(np.uint8), (height, width, 4)))
+
+
+def legend_text(contrast_limits, units: str) -> str:
+    """The legend of the mean-shape colours: the contrast range with its units."""
+    lo, hi = (float(x) for x in contrast_limits)
+    return f"{lo:.3g} (dark) to {hi:.3g} (bright) {units}"
+
+
 def export_paths(record: MatchRecord, folder) -> dict:
     """The files :func:`export_results` writes: ``{target name or "mean": path}``."""
     from ..engine.workflows import safe_name
@@ -259,18 +308,42 @@ class _Run:
     reference: str = ""
 
 
+def unwrap(layer):
+    """The layer behind napari's plugin proxy (or the layer itself)."""
+    return getattr(layer, "__wrapped__", layer)
+
+
+def layer_key(layer) -> int:
+    """A stable identity for a layer: napari hands plugins a new proxy object on every access
+    (``PublicOnlyProxy``, a wrapt proxy), so ``is`` and ``id()`` of what it returns are not stable."""
+    return id(unwrap(layer))
+
+
+def same_layer(a, b) -> bool:
+    """Whether ``a`` and ``b`` are the same layer, proxied or not."""
+    return a is not None and b is not None and layer_key(a) == layer_key(b)
+
+
 class MatchWidget(WorkerRunner, Container):
-    """Match to reference: correspondences of Surface layers to one of them, mean shape and variance."""
+    """Match to reference: correspondences of Surface layers to one of them, mean shape and variance.
+
+    The results of the last run are ``widget.record`` (a :class:`MatchRecord`, also in
+    :data:`RECORDS`) and the mean-shape layer ``widget.mean_layer``.
+    """
 
     def __init__(self, napari_viewer):
+        preload(MATCH_MODULES + GROOM_MODULES)  # preparing resamples
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
+        self.mean_layer = None
+        self._known = weakref.WeakSet()  # the surfaces seen so far (unwrapped): new ones become targets
         self.base_config = Config()  # engine defaults; the widget's options are applied on top
         self._reference = ComboBox(label="Reference", choices=self._surface_choices,
                                    tooltip="The surface every other one is matched to (its vertex order is kept).")
         self._targets = Select(label="Targets", choices=self._surface_choices,
-                               tooltip="Surfaces to match to the reference (default: all the others).")
+                               tooltip="Surfaces to match to the reference (multi-select; new surfaces are "
+                                       "selected; your selection is kept when other layers change).")
         self._n = SpinBox(value=_RESAMPLE.n_vertices, min=100, max=100000, step=100, label="Vertices N",
                           tooltip="Every surface is resampled to N near-uniform vertices before matching.")
         self._pmf = CheckBox(value=_MATCH.pmf, text="Product manifold filter",
@@ -294,21 +367,47 @@ class MatchWidget(WorkerRunner, Container):
         self._progress = ProgressBar(value=0, min=0, max=1, label="Progress", tooltip="One step per pair.")
         self._cancel_btn = PushButton(text="Cancel", enabled=False,
                                       tooltip="Stop after the current pair; nothing of this run is kept.")
-        self._legend = Label(value="", label="Std", tooltip="Colour scale of the mean shape (magma: dark = low).")
+        self._colorbar = Label(value="", label="Std", tooltip="Colour scale of the mean-shape layer: per-vertex "
+                                                             "standard deviation of the aligned shapes.")
+        self._legend = Label(value="", label=" ", tooltip="Colour range of the mean shape (contrast limits), "
+                                                          "in the layers' units.")
         self._export_btn = PushButton(text="Export correspondences", enabled=False,
                                       tooltip="One CSV per pair (<reference>__<target>.csv) and the mean as PLY.")
         self._status = Label(value="", tooltip="What the last run did.")
         super().__init__(widgets=[self._reference, self._targets, self._n, self._pmf, self._reflection,
-                                  self._advanced, self._show_aligned, self._run_btn, self._progress,
-                                  self._cancel_btn, self._legend, self._export_btn, self._status])
+                                  self._show_aligned, self._run_btn, self._progress, self._cancel_btn,
+                                  self._colorbar, self._legend, self._export_btn, self._status])
+        self._collapsible = self._make_collapsible()
         self._run_btn.changed.connect(self.run)
         self._cancel_btn.changed.connect(self.cancel)
         self._export_btn.changed.connect(self._export_dialog)
-        self._reference.changed.connect(self._default_targets)
+        self._reference.changed.connect(self._on_reference_changed)
+        self._last_reference = self._reference.value
         events = napari_viewer.layers.events
         for ev in (events.inserted, events.removed, events.moved):
             ev.connect(self._refresh)
         self._refresh()
+
+    def _make_collapsible(self):
+        """Put the Advanced options in a superqt QCollapsible (collapsed), before "Show aligned"."""
+        from superqt import QCollapsible
+
+        box = QCollapsible("Advanced")
+        box.setToolTip(self._advanced.tooltip)
+        box.toggleButton().setToolTip("Show or hide more matching parameters (k, k max, w orient, rigid starts).")
+        box.addWidget(self._advanced.native)
+        layout = self.native.layout()
+        layout.insertWidget(layout.indexOf(self._show_aligned.native), box)
+        box.collapse(animate=False)
+        return box
+
+    def set_advanced_visible(self, visible: bool):
+        """Expand or collapse the Advanced section."""
+        (self._collapsible.expand if visible else self._collapsible.collapse)(animate=False)
+
+    @property
+    def advanced_visible(self) -> bool:
+        return self._collapsible.isExpanded() and self._collapsible.content().maximumHeight() > 0
 
     # ------------------------------------------------------------- layer lists
 
@@ -317,31 +416,58 @@ class MatchWidget(WorkerRunner, Container):
 
         return [(layer.name, layer) for layer in self._viewer.layers
                 if isinstance(layer, Surface) and "mumatch_mean_of" not in layer.metadata
-                and not layer.name.startswith("aligned ")]
+                and not layer.name.startswith("aligned ") and not layer.name.startswith("inspect ")]
 
     def _default_targets(self, *_):
+        """Select every surface but the reference."""
         ref = self._reference.value
-        self._targets.value = [layer for _, layer in self._surface_choices() if layer is not ref]
+        self._targets.value = [layer for _, layer in self._surface_choices() if not same_layer(layer, ref)]
+
+    def _on_reference_changed(self, *_):
+        """The new reference leaves the targets; the previous one joins them."""
+        ref, old = self._reference.value, self._last_reference
+        self._last_reference = ref
+        chosen = {layer_key(t) for t in self._targets.value}
+        if old is not None:
+            chosen.add(layer_key(old))
+        self._targets.value = [la for _, la in self._surface_choices()
+                               if layer_key(la) in chosen and not same_layer(la, ref)]
 
     def _refresh(self, event=None):
-        self._reference.reset_choices()
-        self._targets.reset_choices()
-        self._default_targets()
-        self._sync_buttons()
+        self.reset_choices()
 
     def reset_choices(self, *_):
+        """Update the layer lists (napari calls this when layers change), keeping the user's selection.
+
+        Targets stay as chosen; surfaces not seen before are added to them; removed
+        layers drop out.
+        """
+        chosen = {layer_key(t) for t in self._targets.value}
         super().reset_choices()
+        surfaces = [la for _, la in self._surface_choices()]
+        new = {layer_key(la) for la in surfaces if unwrap(la) not in self._known}
+        self._known = weakref.WeakSet(unwrap(la) for la in surfaces)
+        ref = self._reference.value
+        self._last_reference = ref
+        self._targets.value = [la for la in surfaces
+                               if layer_key(la) in chosen | new and not same_layer(la, ref)]
         self._sync_buttons()
 
     def _sync_buttons(self):
-        running = self._run is not None
-        self._run_btn.enabled = not running and len(self._surface_choices()) >= 2
-        self._cancel_btn.enabled = running
-        self._export_btn.enabled = not running and self.record is not None
+        n = len(self._surface_choices())
+        self._run_btn.enabled = not self.running and n >= 2
+        self._run_btn.tooltip = ("Match every target to the reference in the background." if n >= 2 else
+                                 "Needs at least two Surface layers (make them with 'Surfaces from labels' "
+                                 "or open meshes).")
+        self._cancel_btn.enabled = self._run is not None
+        self._export_btn.enabled = not self.running and self.record is not None
+        self._export_btn.tooltip = ("One CSV per pair (<reference>__<target>.csv) and the mean as PLY."
+                                    if self.record is not None else "Run 'Match to reference' first.")
 
     @property
     def running(self) -> bool:
-        return self._run is not None
+        """True from the click until the last result layer has been added."""
+        return self._run is not None or self.adding
 
     def settings(self) -> MatchSettings:
         return MatchSettings(n_vertices=int(self._n.value), pmf=bool(self._pmf.value),
@@ -356,8 +482,8 @@ class MatchWidget(WorkerRunner, Container):
         from napari.utils.notifications import show_error
 
         ref = self._reference.value
-        targets = [t for t in self._targets.value if t is not ref]
-        if ref is None or self._run is not None:
+        targets = [t for t in self._targets.value if not same_layer(t, ref)]
+        if ref is None or self.running:
             return
         try:
             if not targets:
@@ -368,15 +494,17 @@ class MatchWidget(WorkerRunner, Container):
             show_error(str(exc))
             return
         run = _Run(reference=ref.name)
-        self._launch(run, match_surfaces(reference, meshes, config, run.stop))
+        gen = match_surfaces(reference, meshes, config, run.stop)
+        self._launch(run, match_layer_data(gen, layer_frame(ref), bool(self._show_aligned.value)))
 
-    def _on_returned(self, run: _Run, record):
+    def _on_returned(self, run: _Run, result):
         from napari.utils.notifications import show_warning
 
         if run.cancelled:
             return
-        if self._failed(record):
+        if self._failed(result):
             return
+        record, layer_data = result
         for name, message in record.result.failures.items():
             show_warning(f"{name}: {message}")
         self.record = record
@@ -384,30 +512,42 @@ class MatchWidget(WorkerRunner, Container):
         ref_layer = self._layer(record.reference)
         if ref_layer is not None:
             ref_layer.metadata["mumatch"] = {"targets": record.targets, "record": record.key}
-        self.add_result_layers(record, ref_layer)
         n_ok, n_bad = len(record.targets), len(record.result.failures)
         self._status.value = f"{n_ok} pair(s) matched" + (f", {n_bad} failed." if n_bad else ".")
+        self.add_result_layers(record, ref_layer, layer_data)
 
     def _layer(self, name):
         return self._viewer.layers[name] if name in self._viewer.layers else None
 
-    def add_result_layers(self, record: MatchRecord, reference_layer=None):
-        """Add (or replace) the mean-shape layer, and the aligned individuals when asked; update the legend."""
-        from napari.layers import Layer
+    def add_result_layers(self, record: MatchRecord, reference_layer=None, layer_data=None):
+        """Replace the mean-shape layer (and the aligned individuals when asked); update the legend.
 
-        data, meta, kind = mean_shape_layer_data(record, reference_layer)
-        for layer in [la for la in self._viewer.layers if la.name == meta["name"]
+        ``layer_data``: the tuples from :func:`result_layer_data`, computed in the
+        worker; when None they are computed here. Layers are added one per
+        event-loop turn (``widget.running`` stays True until the last one).
+        """
+        if layer_data is None:
+            layer_data = result_layer_data(record, layer_frame(reference_layer), bool(self._show_aligned.value))
+        names = {meta["name"] for _, meta, _ in layer_data}
+        for layer in [la for la in self._viewer.layers if la.name in names
                       or ("mumatch_mean_of" in la.metadata and la.name.startswith("mean shape"))]:
             self._viewer.layers.remove(layer)
-        if self._show_aligned.value:
-            for d, m, k in aligned_layer_data(record, reference_layer):
-                if m["name"] in self._viewer.layers:
-                    self._viewer.layers.remove(m["name"])
-                self._viewer.add_layer(Layer.create(d, m, k))
-        self.mean_layer = self._viewer.add_layer(Layer.create(data, meta, kind))
-        std = data[2]
-        units = meta["name"][len("mean shape (std, "):-1]
-        self._legend.value = f"{std.min():.3g} (dark) to {std.max():.3g} (bright) {units}"
+        self.add_layers_stepwise(layer_data, done=self._on_result_layers)
+
+    def _on_result_layers(self, layers):
+        self.mean_layer = layers[-1]
+        self.show_legend(self.mean_layer)
+
+    def show_legend(self, layer):
+        """Colorbar (the layer's own colormap) and its range with units, under the Std label."""
+        from qtpy.QtGui import QImage, QPixmap
+
+        units = layer.name[len("mean shape (std, "):-1] if layer.name.startswith("mean shape (std, ") else "units"
+        self._legend.value = legend_text(layer.contrast_limits, units)
+        img = colorbar_rgba(layer.colormap)
+        self._colorbar_image = img  # QImage does not copy the buffer
+        qimg = QImage(img.data, img.shape[1], img.shape[0], 4 * img.shape[1], QImage.Format.Format_RGBA8888)
+        self._colorbar.native.setPixmap(QPixmap.fromImage(qimg))
 
     def _on_finished(self, run: _Run):
         if run is not self._run:
