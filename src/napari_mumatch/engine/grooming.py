@@ -41,8 +41,9 @@ from scipy import ndimage as ndi
 from skimage.measure import marching_cubes
 
 from .errors import CancelledError, MeshError, VolumeError
-from .mesh import Mesh, enclosed_volume, face_areas, largest_component, surface_area
+from .mesh import Mesh, enclosed_volume, largest_component, surface_area
 from .repair import clean_mesh
+from .repair import is_valid_closed as _is_valid_closed  # noqa: F401 (tests use this name)
 
 __all__ = ["GroomedObject", "groom_labels", "groom_label", "objects_table", "smoothing_sigma",
            "TABLE_COLUMNS", "RECOMMENDED_SMOOTH"]
@@ -288,27 +289,6 @@ def _bounding_boxes(labels: np.ndarray) -> dict:
     return {int(values[j + 1 - offset]): s for j, s in enumerate(ndi.find_objects(compact)) if s is not None}
 
 
-def _is_valid_closed(mesh: Mesh) -> bool:
-    """True when every edge has exactly two faces, used once in each direction, and no face is degenerate.
-
-    Marching cubes on a zero-padded crop almost always gives such a surface
-    (closed, edge-manifold, consistently oriented); pymeshfix then changes
-    nothing but costs ~0.3 s per object, most of the grooming time, so
-    :func:`groom_label` only runs it on meshes that fail this check. The edge
-    counts use one integer key per edge (faster than unique rows).
-    """
-    f, n = mesh.faces, np.int64(mesh.n_vertices)
-    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    # Key per directed edge: 2 * (undirected edge id) + (direction bit). Sorted,
-    # a valid mesh gives pairs (2e, 2e + 1): each edge once in each direction.
-    key = np.sort(2 * (d.min(axis=1) * n + d.max(axis=1)) + (d[:, 0] > d[:, 1]))
-    if len(key) % 2:
-        return False
-    a, b = key[0::2], key[1::2]
-    if not (np.all(a % 2 == 0) and np.all(b == a + 1)):
-        return False
-    scale = float(np.ptp(mesh.vertices, axis=0).max()) or 1.0
-    return bool(face_areas(mesh.vertices, f).min() > 1e-12 * scale * scale)
 
 
 def _bbox_of(labels: np.ndarray, label: int):

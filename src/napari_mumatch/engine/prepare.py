@@ -9,6 +9,7 @@ the parameters that affect it.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,12 +20,18 @@ from . import descriptors, geodesics, spectral
 from .cache import Cache, content_key
 from .config import Config
 from .errors import MeshError
+from .memory import check_budget, estimate_dense_bytes
 from .mesh import Mesh
 from .mesh_io import read_mesh
 from .resample import Provenance, resample
 
 STAGES = ("resample", "laplacian", "eigenpairs", "geodesics", "descriptors")
 N_GEODESIC_SAMPLES = 256  # sources used for mu(G) when the dense matrix is not kept
+#: Peak bytes per input vertex of preparing a large mesh (the mesh itself, ACVD,
+#: closest-point trees, provenance): 1166 measured by ``python benchmarks/large_mesh.py``
+#: on a 2.6 M-vertex sphere (3.06 GB).
+RESAMPLE_BYTES_PER_VERTEX = 1200
+_log = logging.getLogger("napari_mumatch")
 
 
 @dataclass
@@ -116,8 +123,15 @@ def _cache(config: Config, cache: Cache | None) -> Cache:
     return Cache(config.cache.folder or None, enabled=config.cache.enabled)
 
 
-def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None, progress=None) -> PreparedMesh:
+def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None, progress=None,
+            warn=None) -> PreparedMesh:
     """Prepare a mesh for matching (cached).
+
+    Defects of the input (duplicate or unused vertices, zero-area faces,
+    non-manifold parts, several components, holes, inconsistent orientation,
+    fewer vertices than N) are repaired by resampling and each reported by one
+    warning line (see docs/reliability.md); the same warnings are given again
+    when the result comes from the cache.
 
     Parameters
     ----------
@@ -129,6 +143,15 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
         Where to look up and store results; default from ``config.cache``.
     progress : callable(stage: str), optional
         Called before each stage (for progress bars).
+    warn : callable(str), optional
+        Receives each one-line warning; default: the ``napari_mumatch`` logger.
+
+    Raises
+    ------
+    MeshError
+        When the mesh is unusable (see :meth:`.Mesh.validate`).
+    MumatchError
+        When a step would exceed the memory budget (``memory.budget``).
     """
     config = config or Config()
     mesh.validate()
@@ -136,15 +159,22 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
     key = content_key({"v": mesh.vertices, "f": mesh.faces}, cache_params(config))
     hit = cache.load(key)
     if hit is not None:
-        return PreparedMesh.from_arrays(mesh.name, hit, from_cache=True)
-    prepared = _compute(mesh, config, progress)
-    cache.save(key, prepared.to_arrays())
+        prepared = PreparedMesh.from_arrays(mesh.name, hit, from_cache=True)
+    else:
+        check_budget(RESAMPLE_BYTES_PER_VERTEX * mesh.n_vertices,
+                     f"resampling {mesh.name} ({mesh.n_vertices:,} vertices)", config,
+                     hint="decimate the mesh first or raise memory.budget")
+        prepared = _compute(mesh, config, progress)
+        cache.save(key, prepared.to_arrays())
+    for message in prepared.report.get("warnings", []):
+        (warn or _log.warning)(message)
     return prepared
 
 
-def prepare_file(path: str | Path, config: Config | None = None, cache: Cache | None = None, progress=None) -> PreparedMesh:
+def prepare_file(path: str | Path, config: Config | None = None, cache: Cache | None = None, progress=None,
+                 warn=None) -> PreparedMesh:
     """Read a mesh file and :func:`prepare` it."""
-    return prepare(read_mesh(path), config, cache, progress)
+    return prepare(read_mesh(path), config, cache, progress, warn)
 
 
 def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
@@ -177,6 +207,8 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     stage("geodesics")
     n = len(v)
     if n <= gc.dense_max_vertices:
+        # float32 result plus the symmetrisation's blocks and the solver's chunk (small)
+        check_budget(estimate_dense_bytes(n, itemsize=4), f"the dense geodesic matrix for {n:,} vertices", config)
         G = _geodesics(v, f, None, gc.method, gc.heat_t_factor)
         G = np.ascontiguousarray(G, dtype=np.float32)
         mu = geodesics.mean_geodesic_distance(G, mass)

@@ -48,8 +48,9 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .errors import MeshError
-from .mesh import Mesh, edge_codes as _codes, face_areas, submesh, surface_area, unique_edges
-from .repair import clean_mesh
+from .mesh import Mesh, edge_codes as _codes, enclosed_volume, face_areas, submesh, surface_area, unique_edges
+from .repair import (boundary_loops, clean_mesh, corner_fans, diagnose, drop_duplicate_faces, is_valid_closed,
+                     merge_duplicate_vertices, split_at_fans)
 
 METHODS = ("acvd", "isotropic", "quadric")
 #: ACVD needs several input vertices per cluster to make equal-area cells.
@@ -59,6 +60,9 @@ DEGENERATE_AREA = 1e-3
 COUNT_TOLERANCE = 0.01
 #: On open surfaces, only holes with at most this many edges are filled.
 MAX_HOLE_EDGES = 24
+#: pymeshfix grows faster than linearly (~10 s at 160,000 vertices, minutes at
+#: 650,000); above this the resampled mesh is repaired instead (see :func:`_repair`).
+MAX_PYMESHFIX_VERTICES = 200_000
 
 
 def _unique_edges(faces, n):
@@ -252,21 +256,52 @@ def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
 
 
 def _working_mesh(mesh: Mesh, clean: bool | None):
-    """The used, non-degenerate part of the input, cleaned or not, largest component."""
+    """The used, non-degenerate part of the input, cleaned or not, largest component.
+
+    Exact duplicate vertices are merged first (a triangle soup would otherwise be
+    one component per face). Above :data:`MAX_PYMESHFIX_VERTICES` vertices
+    pymeshfix is skipped: a valid closed manifold needs nothing from it, and
+    anything else is left to the repair of the resampled mesh (reported).
+    Returns the working mesh, whether cleaning was asked, the number of
+    components dropped and a dict of what was done.
+    """
     area = face_areas(mesh.vertices, mesh.faces)
     if not np.isfinite(area).all() or area.sum() <= 0:
         raise MeshError(f"{mesh.name}: the surface has zero area (all faces degenerate); nothing to resample.")
-    work = submesh(Mesh(mesh.vertices, mesh.faces, name=mesh.name), area > 1e-12 * area.mean())
-    closed = len(_boundary_edges(work.faces, work.n_vertices)) == 0
+    work, merged = merge_duplicate_vertices(Mesh(mesh.vertices, mesh.faces, name=mesh.name))
+    work, repeated = drop_duplicate_faces(work)
+    area = face_areas(work.vertices, work.faces)
+    keep = area > 1e-12 * area.mean()
+    work = submesh(work, keep)
+    fans = corner_fans(work.faces, work.n_vertices)
+    if fans.max() + 1 > work.n_vertices:  # more fans than vertices: some vertex or edge is non-manifold
+        work = split_at_fans(work)
+    work, dropped, share = _keep_largest(work)
+    loops = boundary_loops(work)
+    closed = loops == 0
     do_clean = closed if clean is None else bool(clean)
-    if do_clean:
+    ran = skipped = False
+    if do_clean and work.n_vertices <= MAX_PYMESHFIX_VERTICES:
         work, _ = clean_mesh(work, fill_holes=True)
-    f = work.faces
-    labels = _components(f, work.n_vertices)[f[:, 0]]
+        ran = True
+    elif do_clean:  # large: pymeshfix only has work to do on an invalid surface, and too slow for it
+        skipped = not (closed and is_valid_closed(work))
+    work, more, share2 = _keep_largest(work)
+    info = {"merged": merged, "dropped_faces": int((~keep).sum()), "repeated_faces": repeated, "pymeshfix": ran,
+            "pymeshfix_skipped": skipped, "kept_area_share": share * share2, "boundary_loops": loops}
+    return work, do_clean, dropped + more, info
+
+
+def _keep_largest(mesh: Mesh):
+    """The component with the most faces, the number of others dropped, and its share of the area."""
+    f = mesh.faces
+    labels = _components(f, mesh.n_vertices)[f[:, 0]]
     comps, counts = np.unique(labels, return_counts=True)
-    if len(comps) > 1:
-        work = submesh(work, labels == comps[np.argmax(counts)])
-    return work, do_clean, len(comps) - 1
+    if len(comps) == 1:
+        return mesh, 0, 1.0
+    big = labels == comps[np.argmax(counts)]
+    a = face_areas(mesh.vertices, f)
+    return submesh(mesh, big), len(comps) - 1, float(a[big].sum() / a.sum())
 
 
 def _subdivide(v, f):
@@ -547,7 +582,8 @@ def resample(mesh: Mesh, n_vertices: int, clean: bool | None = None, seed: int =
     if n < 4:
         raise MeshError(f"cannot resample to {n} vertices; ask for at least 4 (muMatch uses 2000).")
     mesh.validate()
-    work, cleaned, dropped = _working_mesh(mesh, clean)
+    diag = diagnose(mesh)
+    work, cleaned, dropped, winfo = _working_mesh(mesh, clean)
     v, f = work.vertices, work.faces
     surf = _Surface(v, f)
     request, best = n, None
@@ -563,6 +599,8 @@ def resample(mesh: Mesh, n_vertices: int, clean: bool | None = None, seed: int =
         raise MeshError(f"{mesh.name}: resampling with {method} produced no valid surface; "
                         "the mesh is degenerate or too small.")
     P, F, filled, info = best
+    if len(_boundary_edges(F, len(P))) == 0 and enclosed_volume(P, F) < 0:
+        F = np.ascontiguousarray(F[:, ::-1])  # closed: outward, whatever the input's orientation
     q = mesh_quality(P, F)
     if not (q["manifold"] and q["oriented"] and q["components"] == 1 and q["min_area_ratio"] > 0.1 * DEGENERATE_AREA):
         raise MeshError(f"{mesh.name}: resampling with {method} could not produce a manifold, oriented, "
@@ -575,12 +613,53 @@ def resample(mesh: Mesh, n_vertices: int, clean: bool | None = None, seed: int =
         "method": method, "n_target": n, **q,
         "vertex_error_pct": 100.0 * (q["vertices"] - n) / n,
         "time": time.perf_counter() - t0,
-        "cleaned": bool(cleaned), "upsampled": bool(work.n_vertices < n), "subdivisions": int(info["subdivisions"]),
+        "cleaned": bool(cleaned), "upsampled": bool(work.n_vertices < n), "input_vertices": int(work.n_vertices),
+        "subdivisions": int(info["subdivisions"]),
         "holes_filled": int(filled), "components_dropped": int(dropped),
         "area_change_pct": 100.0 * (surface_area(P, F) / surface_area(v, f) - 1.0),
         "closed": q["boundary_edges"] == 0, "seed": int(seed), "attempts": attempt,
+        "input_defects": diag.as_dict(), "duplicates_merged": int(winfo["merged"]),
+        "pymeshfix": bool(winfo["pymeshfix"]),
     }
+    report["warnings"] = input_warnings(mesh.name, diag, report, winfo)
     return Mesh(P, F, pdata, mesh.name), prov, report
+
+
+def input_warnings(name: str, diag, report: dict, winfo: dict) -> list[str]:
+    """One-line messages about what resampling did to a defective input (empty for a clean one)."""
+    out = []
+    if diag.duplicate_vertices:
+        out.append(f"{name}: merged {diag.duplicate_vertices} duplicate vertices (same position as another) before "
+                   "resampling; exported maps still use the file's numbering.")
+    if diag.unused_vertices:
+        out.append(f"{name}: {diag.unused_vertices} vertices belong to no face; they are ignored by resampling and "
+                   "mapped through their closest surface point.")
+    if winfo["dropped_faces"]:
+        out.append(f"{name}: dropped {winfo['dropped_faces']} zero-area faces.")
+    if winfo["repeated_faces"]:
+        out.append(f"{name}: dropped {winfo['repeated_faces']} duplicate faces (same vertices as another face).")
+    if diag.nonmanifold_edges or diag.nonmanifold_vertices:
+        out.append(f"{name}: {diag.nonmanifold_edges} non-manifold edges and {diag.nonmanifold_vertices} non-manifold "
+                   "vertices; the surface is cut apart there (the pieces become separate components).")
+    if report["components_dropped"]:
+        out.append(f"{name}: kept the largest of {report['components_dropped'] + 1} connected components "
+                   f"({100 * winfo['kept_area_share']:.0f} % of the area); split the file to use the others.")
+    loops = winfo["boundary_loops"]  # of the part kept
+    if loops > 1 and not report["closed"]:
+        out.append(f"{name}: the open surface has {loops} boundary loops (holes?), kept as boundaries; "
+                   "set resample.clean: always to fill them.")
+    if loops and report["closed"]:
+        out.append(f"{name}: filled {loops} boundary loops (holes) to make a closed surface.")
+    if diag.misoriented_edges:
+        out.append(f"{name}: faces are not consistently oriented ({diag.misoriented_edges} edges disagree); the "
+                   "resampled mesh is oriented consistently" + (", outward." if report["closed"] else "."))
+    if winfo["pymeshfix_skipped"]:
+        out.append(f"{name}: {diag.vertices:,} vertices is too many for pymeshfix (over {MAX_PYMESHFIX_VERTICES:,}); "
+                   "the resampled mesh is repaired instead.")
+    if report["upsampled"]:
+        out.append(f"{name}: {report['input_vertices']} vertices, fewer than N={report['n_target']}; the surface "
+                   f"was subdivided {report['subdivisions']} time(s) before resampling (no new detail is made).")
+    return out
 
 
 def _provenance(mesh: Mesh, P, F, surf_in=None) -> Provenance:
