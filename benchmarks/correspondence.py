@@ -228,6 +228,8 @@ def main():
     cfgs = {"ours (full)": cfg}
     if args.variants:
         cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
+        cfgs["ours, no coupled refinement"] = cfg.replace("match", coupled=False)
+        cfgs["ours, coupled as pure non-rigid ICP"] = cfg.replace("match", coupled_spectral_weight=0.0)
         cfgs["ours, paper's k=8 + kernel refinement (eqs. 6-11)"] = cfg.replace("match", k=8, kernel_refine=True)
         cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
         cfgs["ours, reflection never"] = cfg.replace("match", reflection="never")

@@ -330,6 +330,14 @@ def test_output_names_cannot_leave_the_folder(tmp_path, name):
     assert target.parent == tmp_path.resolve()
 
 
+def test_long_output_names_are_cut_and_stay_distinct(tmp_path):
+    from napari_mumatch.engine.workflows import MAX_NAME, safe_name
+
+    a, b = safe_name("x" * 300 + "a"), safe_name("x" * 300 + "b")
+    assert len(a) <= MAX_NAME and len(b) <= MAX_NAME and a != b
+    (tmp_path / f"{a}.csv").write_text("ok")  # the file system accepts it
+
+
 def test_input_files_cannot_run_code(tmp_path):
     from napari_mumatch.engine.volumes import read_volume
     from napari_mumatch.engine.errors import VolumeError

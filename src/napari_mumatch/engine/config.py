@@ -20,11 +20,15 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from .errors import ConfigError
+from .memory import parse_budget
 
 
-def param(default, help: str, range: tuple | None = None, choices: tuple | None = None):
-    """A documented configuration field (``range`` is inclusive; None means unbounded)."""
-    return field(default=default, metadata={"help": help, "range": range, "choices": choices})
+def param(default, help: str, range: tuple | None = None, choices: tuple | None = None, check=None):
+    """A documented configuration field (``range`` is inclusive; None means unbounded).
+
+    ``check``, when given, is called with the value and raises :class:`ConfigError` if it is invalid.
+    """
+    return field(default=default, metadata={"help": help, "range": range, "choices": choices, "check": check})
 
 
 @dataclass
@@ -98,6 +102,11 @@ class MatchConfig:
                                (0, 6))
     rigid_starts: bool = param(True, "Also start from rigid alignments (principal axes + ICP, both hands); every "
                                "start is refined and the one with the lowest distortion wins.")
+    coupled: bool = param(True, "Extrinsically coupled refinement after ZoomOut: non-rigid ICP in a spectral "
+                          "deformation basis, applied to the best map and the rigid start of each hand; the map with "
+                          "the lowest distortion is kept (engine/nonrigid.py).")
+    coupled_spectral_weight: float = param(0.01, "Coupled refinement: weight of the spectral embedding against the "
+                                           "coordinates (0 = pure non-rigid ICP).", (0.0, None))
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(True, "Product manifold filter (section 3.2.3): a bijective, continuous map.")
@@ -105,10 +114,12 @@ class MatchConfig:
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
                              (0.01, 2.0))
     pmf_samples: int = param(500, "Correspondences used by the filter's kernels (0 = all; fewer is faster).", (0, None))
-    reflection: str = param("auto", "Match the target as a mirror image: auto (decide by distortion), never, always.",
+    reflection: str = param("auto", "Match the target as a mirror image: auto (decide by extrinsic fits), "
+                            "never, always.",
                             choices=("auto", "never", "always"))
-    reflection_margin: float = param(0.9, "auto: a mirror-image map must have distortion below this factor times "
-                                     "the direct map's to be chosen.", (0.1, 10.0))
+    reflection_margin: float = param(0.8, "auto: the mirror-image map is chosen when (rigid-fit residual ratio "
+                                     "mirror/direct) x (the maps' similarity-fit residual ratio) is below this.",
+                                     (0.1, 10.0))
     distortion_samples: int = param(4000, "Vertex pairs sampled to measure distortion (eq. 19).", (100, None))
     seed: int = param(0, "Random seed for sampled quantities.", (0, None))
 
@@ -159,6 +170,15 @@ class CacheConfig:
 
 
 @dataclass
+class MemoryConfig:
+    """Memory budget checked before every dense N x N step."""
+
+    budget: str = param("50%", "Largest memory one dense step may take: a share of the RAM available when it starts "
+                        "('50%') or a size ('4GB', '512MiB'). Over it, the step stops with a message saying what it needs.",
+                        check=parse_budget)
+
+
+@dataclass
 class Config:
     """The whole pipeline's configuration."""
 
@@ -170,6 +190,7 @@ class Config:
     match: MatchConfig = field(default_factory=MatchConfig)
     dfm: DFMConfig = field(default_factory=DFMConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -206,6 +227,8 @@ def _check_value(where: str, f: dataclasses.Field, hint, value):
     choices = f.metadata.get("choices")
     if choices and value not in choices:
         raise ConfigError(f"{where}: {value!r} is not one of {', '.join(choices)}.")
+    if f.metadata.get("check"):
+        f.metadata["check"](value)
     return value
 
 

@@ -25,12 +25,12 @@ from .config import Config
 from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
 from .mesh import boundary_edges
+from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
 from .rigid import rigid_starts
 
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
 SCREEN_K = 40  # ZoomOut size at which the starts are compared
-RIGID_DECISIVE = 0.9  # rigid-fit residual ratio below which the better-aligned hand is taken
 
 
 class _Shape:
@@ -139,12 +139,13 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         if mc.w_orient > 0 or not reflected:  # without the orientation term eq. 5 has no handedness
             starts.append((f"spectral-{'mirror' if reflected else 'direct'}", reflected,
                            _intrinsic_start(s1, s2, mc, -1 if reflected else 1, timings)))
-    residuals = {}
+    residuals, rigid_maps = {}, {}
     if mc.rigid_starts:
         t0 = time.perf_counter()
         for p2p0, reflected, res in rigid_starts(s1.p.vertices, s2.p.vertices):
             residuals[reflected] = res
             if reflected in hands:
+                rigid_maps[reflected] = p2p0
                 C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
                 starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
         timings["rigid"] = time.perf_counter() - t0
@@ -166,7 +167,30 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
             C, p2p = _zoomout(s1, s2, C, mc, timings)
             d = _distortion(p2p, s1.p, s2.p, mc)
         out.append((name, reflected, C, p2p, d))
+    if mc.coupled:
+        out += _coupled_candidates(s1, s2, out, rigid_maps, mc, timings)
     return out, residuals
+
+
+def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, timings: dict):
+    """The coupled refinement (engine/nonrigid.py) of each hand's best map and of the rigid
+    start of each hand, which also competes as it is: on shapes whose intrinsic geometry
+    differs (teeth of different families) ZoomOut can lose a good rigid alignment."""
+    t0 = time.perf_counter()
+    p1, p2 = s1.p, s2.p
+    ev1, ev2 = p1.evecs[:, : mc.k_max], p2.evecs[:, : mc.k_max]
+    seeds = [(name, reflected, p2p, False) for name, reflected, _, p2p, _ in refined]
+    seeds += [(f"rigid-{'mirror' if r else 'direct'}-icp", r, p2p, True) for r, p2p in rigid_maps.items()]
+    out = []
+    for name, reflected, p2p, keep_seed in seeds:
+        maps = [(name + "+coupled", coupled_refine(p2p, p1.vertices, p2.vertices, ev1, ev2, p1.mass, p2.mass, reflected,
+                                                    spectral_weight=mc.coupled_spectral_weight))]
+        if keep_seed:
+            maps.append((name, p2p))
+        for label, q in maps:
+            out.append((label, reflected, rf.fmap_from_pointmap(q, ev1, ev2, p2.mass), q, _distortion(q, p1, p2, mc)))
+    timings["coupled"] = time.perf_counter() - t0
+    return out
 
 
 def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = None, descriptors=None,
@@ -208,30 +232,41 @@ def extrinsic_residual(p2p_21, vertices1, vertices2, reflected: bool) -> float:
 def _choose_hand(best: dict, residuals: dict, source, target, mc):
     """Pick the direct or the mirror-image map.
 
-    When the rigid alignments of the two hands differ clearly (residual ratio below
-    ``RIGID_DECISIVE``), the better-aligned hand is taken: mirror-image organs (left and
-    right molars) align far better with a reflection, and this is more reliable than
-    intrinsic distortion, which is nearly blind to reflections of near-symmetric shapes.
-    Otherwise a clearly lower distortion decides. When the two are within ``reflection_margin``
-    (as for a near-symmetric object and its mirror, whose distortions are alike), the
-    extrinsic fit decides if it clearly differs (mirror-image organs align far better
-    with a reflection); otherwise the direct map is kept (a symmetric body matched
-    left to right is an orientation-reversing map with the same distortion).
+    Two extrinsic fits are compared, as ratios mirror / direct: the rigid alignments of
+    the two hands (no correspondence involved) and the final maps, each fitted by the
+    best similarity transform of its own hand (RMS residual). The mirror map is taken
+    when the product of the two ratios is below ``reflection_margin``; otherwise the
+    direct map is kept. Intrinsic distortion is not used: it is blind to reflections of
+    near-symmetric shapes (on FAUST the flipped map often has the lower distortion), and
+    a near-symmetric body matched left to right fits a reflection as well as the right
+    map fits a rotation, hence the margin and the default to the direct map.
+
+    Measured on the candidates of the TEETH and FAUST pairs (benchmarks/correspondence.py):
+    this picks the hand of an oracle on FAUST (1 flipped pair of 45, where the direct
+    map itself is flipped, against 10 when distortion took part) and on all but three
+    TEETH pairs.
     """
     if len(best) == 1:
         return next(iter(best.values()))
     direct, mirror = best[False], best[True]
+    ratio = (extrinsic_residual(mirror[3], target.vertices, source.vertices, True)
+             / max(extrinsic_residual(direct[3], target.vertices, source.vertices, False), 1e-12))
     if len(residuals) == 2:
-        lo, hi = sorted(residuals.values())
-        if lo < RIGID_DECISIVE * hi:
-            return mirror if residuals[True] < residuals[False] else direct
-    if mirror[4] < mc.reflection_margin * direct[4]:
-        return mirror
-    if direct[4] < mc.reflection_margin * mirror[4]:
-        return direct
-    r_direct = extrinsic_residual(direct[3], target.vertices, source.vertices, False)
-    r_mirror = extrinsic_residual(mirror[3], target.vertices, source.vertices, True)
-    return mirror if r_mirror < mc.reflection_margin * r_direct else direct
+        ratio *= residuals[True] / max(residuals[False], 1e-12)
+    return mirror if ratio < mc.reflection_margin else direct
+
+
+def _check_memory(source, target, mc, config):
+    """Refuse, with what it would need, a pair whose dense steps exceed the memory budget."""
+    from .memory import check_budget, estimate_dense_bytes
+
+    n1, n2 = target.n_vertices, source.n_vertices
+    if mc.pmf:  # lapjv's peak is 1.5x the score matrix, on top of it (measured)
+        check_budget(estimate_dense_bytes(n1, n2, copies=3),
+                     f"the {n1:,} x {n2:,} point assignment of {source.name} to {target.name}", config)
+    if mc.kernel_refine:
+        check_budget(estimate_dense_bytes(max(n1, n2), copies=2), f"the geodesic kernels of {max(n1, n2):,} vertices",
+                     config)
 
 
 def _match(source, target, config, descriptors, warn):
@@ -242,6 +277,7 @@ def _match(source, target, config, descriptors, warn):
     mc = dataclasses.replace(mc, k=max(2, min(mc.k, mc.k_max // 2)))
     for w in _check_pair(source, target, mc):
         (warn or (lambda m: None))(w)
+    _check_memory(source, target, mc, config)
     describe = descriptors or (lambda p: p.descriptors)
     s1, s2 = _Shape(target, describe(target)), _Shape(source, describe(source))
     timings: dict[str, float] = {}

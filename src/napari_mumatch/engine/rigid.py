@@ -62,8 +62,12 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1):
         R = ua @ np.diag(signs) @ ub.T  # maps b's principal frame onto a's
         reflect = bool(np.linalg.det(R) < 0)
         x = b @ R.T
+        previous = None
         for _ in range(iterations):
             _, j = tree.query(x)
+            if previous is not None and np.array_equal(j, previous):
+                break  # converged: the same correspondences give the same transform
+            previous = j
             y = a[j]
             mx, my = x.mean(axis=0), y.mean(axis=0)
             Rk = _procrustes(x - mx, y - my, reflect=False)  # keep the handedness of the start

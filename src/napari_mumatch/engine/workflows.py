@@ -19,9 +19,18 @@ OBJECT_COLUMNS = ["label", "file", "vertices", "faces", "area", "volume", "compo
                   "touches_border", "status", "message"]
 
 
+MAX_NAME = 100  # characters kept from a user-controlled name (file systems allow 255 bytes)
+
+
 def safe_name(name: str) -> str:
-    """A file-name-safe version of a user-controlled name (no separators, no leading dots)."""
+    """A file-name-safe version of a user-controlled name (no separators, no leading dots,
+    at most ``MAX_NAME`` characters: longer names are cut and end with a short hash)."""
     cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("._")
+    if len(cleaned) > MAX_NAME:
+        import hashlib
+
+        digest = hashlib.sha256(str(name).encode("utf-8", "surrogatepass")).hexdigest()[:8]
+        cleaned = cleaned[: MAX_NAME - 9].rstrip("._") + "_" + digest
     return cleaned or "unnamed"
 
 
@@ -100,8 +109,8 @@ def match_files(source, target, output, config: Config | None = None, force: boo
         raise MumatchError(f"{output}: the correspondence output must be a .csv file.")
     cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
     src_mesh, tgt_mesh = read_mesh(source), read_mesh(target)
-    ps = prepare(src_mesh, config, cache=cache)
-    pt = prepare(tgt_mesh, config, cache=cache)
+    ps = prepare(src_mesh, config, cache=cache, warn=warn)
+    pt = prepare(tgt_mesh, config, cache=cache, warn=warn)
     corr = match(ps, pt, config, descriptors=descriptors, warn=warn)
     write_csv(output, corr.input_map, src_mesh.vertices, tgt_mesh.vertices)
     return corr

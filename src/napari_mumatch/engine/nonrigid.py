@@ -1,0 +1,87 @@
+"""Extrinsically coupled refinement of a point map: non-rigid ICP in a spectral basis.
+
+Intrinsic refinement (ZoomOut) cannot see how the two surfaces sit in space, and on
+shapes whose intrinsic geometry differs between specimens (tooth crowns of different
+families) it can drift away from a good rigid alignment. This step couples the map
+with the coordinates, in the spirit of Smooth Shells (Eisenberger et al. 2020) and of
+non-rigid ICP: shape 2 is aligned to its images on shape 1 by a similarity transform of
+fixed handedness, then deformed by a smooth displacement field expressed in its first
+few Laplace-Beltrami eigenfunctions (more of them at each stage, coarse to fine); each
+vertex then takes the vertex of shape 1 that is nearest in a joint space of deformed
+coordinates and spectral embedding (the functional map of the current point map).
+
+There is no well-kept library for this on triangle meshes with a spectral deformation
+basis (pycpd's non-rigid CPD works on point sets with a Gaussian kernel and is O(N^2)
+per iteration), hence these few lines of numpy/scipy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .rigid import _procrustes
+
+
+def _similarity(x, y, reflect: bool):
+    """``x`` moved by the best similarity transform (handedness fixed) onto ``y``."""
+    mx, my = x.mean(axis=0), y.mean(axis=0)
+    xc = (x - mx) @ _procrustes(x - mx, y - my, reflect=reflect).T
+    scale = float(np.sum(xc * (y - my)) / max(np.sum(xc * xc), 1e-300))
+    return scale * xc + my
+
+
+def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, reflect: bool = False,
+                   deform_sizes=(4, 8, 16, 32), iterations: int = 2, spectral_weight: float = 0.01,
+                   k: int | None = None, n_candidates: int = 16):
+    """Refine ``p2p_21`` (shape 2 -> shape 1) by spectral-basis non-rigid ICP.
+
+    Parameters
+    ----------
+    p2p_21 : (N2,) int array
+        Initial map: ``p2p_21[i]`` is the vertex of shape 1 matched to vertex ``i`` of 2.
+    vertices1, vertices2 : (N1, 3), (N2, 3) arrays
+    evecs1, evecs2 : (N1, >=k), (N2, >=max(deform_sizes, k)) mass-orthonormal eigenvectors.
+    mass1, mass2 : (N1,), (N2,) lumped vertex areas.
+    reflect : bool
+        Handedness of the alignment: True for a mirror-image map.
+    deform_sizes : sequence of int
+        Eigenfunctions of shape 2 spanning the displacement field, one entry per stage.
+    iterations : int
+        Point-map updates per stage.
+    spectral_weight : float
+        Weight of the spectral embedding against the coordinates (both are normalised
+        by the square root of the surface area); 0 is pure non-rigid ICP.
+    k : int, optional
+        Eigenfunctions in the spectral embedding (default: all given for shape 1).
+    n_candidates : int
+        Nearest vertices in space among which the joint cost picks (the coordinates
+        dominate the cost, so an exact joint search is not needed).
+
+    Returns
+    -------
+    p2p_21 : (N2,) int array
+    """
+    p2p = np.asarray(p2p_21, dtype=np.int64)
+    a1, a2 = float(np.sum(mass1)), float(np.sum(mass2))
+    x1 = (vertices1 - vertices1.mean(axis=0)) / np.sqrt(a1)
+    x2 = (vertices2 - vertices2.mean(axis=0)) / np.sqrt(a2)
+    k = evecs1.shape[1] if k is None else k
+    ph1, ph2 = evecs1[:, :k] * np.sqrt(a1), evecs2[:, :k] * np.sqrt(a2)
+    basis = evecs2[:, : max(deform_sizes)] * np.sqrt(a2)
+    m2 = np.asarray(mass2) / a2
+    tree = cKDTree(x1)
+    n_candidates = min(n_candidates, len(x1))
+    for size in deform_sizes:
+        b = basis[:, :size]
+        for _ in range(iterations):
+            y = x1[p2p]
+            moved = _similarity(x2, y, reflect)
+            deformed = moved + b @ (b.T @ (m2[:, None] * (y - moved)))
+            _, cand = tree.query(deformed, k=n_candidates)
+            cost = np.sum((x1[cand] - deformed[:, None]) ** 2, axis=2)
+            if spectral_weight > 0:
+                emb1 = ph1 @ (ph2.T @ (m2[:, None] * ph1[p2p])).T  # functional map of the current map
+                cost += spectral_weight**2 * np.sum((emb1[cand] - ph2[:, None]) ** 2, axis=2)
+            p2p = cand[np.arange(len(cand)), np.argmin(cost, axis=1)]
+    return p2p
