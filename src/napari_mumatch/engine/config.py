@@ -105,7 +105,7 @@ class MatchConfig:
     coupled: bool = param(True, "Extrinsically coupled refinement after ZoomOut: non-rigid ICP in a spectral "
                           "deformation basis, applied to the best map and the rigid start of each hand; the map with "
                           "the lowest distortion is kept (engine/nonrigid.py).")
-    coupled_spectral_weight: float = param(0.01, "Coupled refinement: weight of the spectral embedding against the "
+    coupled_spectral_weight: float = param(0.01, "Coupled refinement: weight of the spectral embedding (first k eigenfunctions) against the "
                                            "coordinates (0 = pure non-rigid ICP).", (0.0, None))
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))

@@ -184,7 +184,7 @@ def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, t
     out = []
     for name, reflected, p2p, keep_seed in seeds:
         maps = [(name + "+coupled", coupled_refine(p2p, p1.vertices, p2.vertices, ev1, ev2, p1.mass, p2.mass, reflected,
-                                                    spectral_weight=mc.coupled_spectral_weight))]
+                                                    spectral_weight=mc.coupled_spectral_weight, k=mc.k))]
         if keep_seed:
             maps.append((name, p2p))
         for label, q in maps:
