@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import signal
@@ -19,7 +21,7 @@ from napari_mumatch.cli import main  # noqa: E402
 from napari_mumatch.engine import batch  # noqa: E402
 from napari_mumatch.engine.config import load_config  # noqa: E402
 from napari_mumatch.engine.correspondence import read_csv  # noqa: E402
-from napari_mumatch.engine.errors import MumatchError  # noqa: E402
+from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
 from napari_mumatch.engine.mesh_io import write_mesh  # noqa: E402
 from napari_mumatch.engine.samples import ellipsoid_mesh, sphere_mesh  # noqa: E402
 
@@ -55,6 +57,13 @@ def make_folder(root: Path, names="abc") -> tuple[Path, Path]:
     cfg = root / "cfg.yml"
     cfg.write_text(CONFIG)
     return folder, cfg
+
+
+def status_text(out: Path) -> str:
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["batch", "--status", str(out)]) == 0
+    return text.getvalue()
 
 
 def mtimes(out: Path) -> dict[str, int]:
@@ -133,7 +142,7 @@ def test_corrupt_mesh_is_isolated_and_status(tmp_path, client, capsys):
     assert manifest["inputs"]["zbad"]["prepared"] is False
     assert main(["batch", "--status", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "3 done, 3 failed, 0 pending" in text
+    assert "3 done, 0 running, 3 failed, 0 pending" in text
     assert text.count("failed a -> zbad") == 1 and "zbad.off" in text
 
 
@@ -161,44 +170,159 @@ def test_changed_input_or_parameter_invalidates_exactly(tmp_path, client):
     assert moved.skipped == 3
 
 
+def test_finished_outputs_are_recognised_without_the_manifest(tmp_path, client):
+    """A pair finished after the manifest's last rewrite (kill -9) is not recomputed; a CSV that
+    does not belong to its NPZ (another run's, interrupted) is."""
+    folder, cfg_file = make_folder(tmp_path)
+    cfg = load_config(cfg_file)
+    out = tmp_path / "out"
+    batch.run_batch(folder, out, ("all", None), cfg, client=client)
+    before = mtimes(out)
+    manifest = batch.read_manifest(out)
+    for name in ("a__b", "a__c"):
+        manifest["pairs"][name].update(status="pending", time=None)
+    batch.write_manifest(out, manifest)
+    csv_b = out / "pairs" / "b__c.csv"
+    csv_b.write_bytes(csv_b.read_bytes().replace(b"\n1,", b"\n2,", 1))
+    again = batch.run_batch(folder, out, ("all", None), cfg, client=client)
+    assert (again.done, again.skipped) == (1, 2) and mtimes(out)["a__b.npz"] == before["a__b.npz"]
+    entry = again.manifest["pairs"]["a__b"]
+    assert entry["status"] == "done" and entry["recovered"] is True and entry["distortion"] < 0.2
+    assert mtimes(out)["b__c.npz"] != before["b__c.npz"]
+    with np.load(out / "pairs" / "a__b.npz", allow_pickle=False) as z:
+        assert str(z["batch_key"]) == entry["key"] and str(z["batch_csv_sha256"]) == batch.file_sha256(
+            out / "pairs" / "a__b.csv")
+
+
+def test_in_process_run_equals_dask_and_can_be_stopped(tmp_path, client):
+    folder, cfg_file = make_folder(tmp_path)
+    cfg = load_config(cfg_file)
+    dask_run = batch.run_batch(folder, tmp_path / "dask", ("reference", "a"), cfg, client=client)
+    events = []
+    gen = batch.iter_batch(folder, tmp_path / "local", ("reference", "a"), cfg)  # no client: this thread
+    while True:
+        try:
+            events.append(next(gen))
+        except StopIteration as stop:
+            local = stop.value
+            break
+    assert [e.kind for e in events] == ["start", "prepared", "prepared", "prepared", "done", "done"]
+    assert [e.done for e in events[-2:]] == [1, 2] and events[-1].total == 2
+    assert (dask_run.done, local.done) == (2, 2)
+    corrs = batch.load_results(tmp_path / "local", local.manifest)
+    assert sorted(corrs) == ["a__b", "a__c"] and corrs["a__b"].target_name == "b"
+    np.testing.assert_array_equal(corrs["a__c"].input_map, read_csv(tmp_path / "local" / "pairs" / "a__c.csv")[1])
+    for name in ("a__b", "a__c"):
+        for ext in (".csv", ".npz"):
+            a, b = (tmp_path / o / "pairs" / f"{name}{ext}" for o in ("dask", "local"))
+            if ext == ".csv":
+                assert a.read_bytes() == b.read_bytes()
+            else:
+                with np.load(a) as za, np.load(b) as zb:
+                    np.testing.assert_array_equal(za["input_map"], zb["input_map"])
+    # should_stop: stops after the first pair, on a client and in process; a rerun finishes the rest
+    for c, out in ((client, tmp_path / "stop-dask"), (None, tmp_path / "stop-local")):
+        seen = []
+        with pytest.raises(CancelledError):
+            batch.run_batch(folder, out, ("reference", "a"), cfg, client=c, progress=lambda k, n, e: seen.append(k),
+                            should_stop=lambda: "done" in seen)
+        m = batch.read_manifest(out)
+        assert [e["status"] for e in m["pairs"].values()].count("done") == 1
+        # A cancelled dask task may still run: it writes nothing once its run is over, or, if it was
+        # already writing, complete stamped outputs that the rerun takes as done (recovered).
+        assert not (out / ".lock").exists() and not list((out / "pairs").glob(".*.part*"))
+        again = batch.run_batch(folder, out, ("reference", "a"), cfg, client=c)
+        assert again.failed == 0 and again.done + again.skipped == 2
+        if c is None:  # in process nothing outlives the run
+            assert again.done == 1
+        assert all(e["status"] == "done" for e in again.manifest["pairs"].values())
+        for name in ("a__b", "a__c"):
+            csv_file = out / "pairs" / f"{name}.csv"
+            assert csv_file.read_bytes() == (tmp_path / "dask" / "pairs" / f"{name}.csv").read_bytes()
+
+
+def test_output_lock_is_exclusive_and_named(tmp_path):
+    out = tmp_path / "out"
+    with batch.OutputLock(out):
+        info = batch.read_lock(out)
+        assert info["pid"] == os.getpid() and batch.lock_holder_alive(info) is True
+        with pytest.raises(MumatchError, match=rf"in use by another mumatch batch \(pid {os.getpid()} on "):
+            with batch.OutputLock(out):
+                pass
+    assert not out.exists()  # nothing was written: no lock file, no empty folder
+    assert batch.lock_holder_alive({"host": "elsewhere", "pid": 1}) is None
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    assert batch.lock_holder_alive({"host": __import__("socket").gethostname(), "pid": int(dead.stdout)}) is False
+
+
+def test_worker_settings(client):
+    """One thread per worker process, BLAS/OpenMP pinned to one thread before the workers start."""
+    def probe():
+        from threadpoolctl import threadpool_info
+
+        return os.getpid(), os.environ.get("OMP_NUM_THREADS"), [p["num_threads"] for p in threadpool_info()]
+
+    info = client.run(probe)
+    assert len(info) == 2 and set(client.nthreads().values()) == {1}
+    for pid, omp, pools in info.values():
+        assert pid != os.getpid() and omp == "1" and pools and set(pools) == {1}
+
+
 def test_resume_after_sigkill(tmp_path, client):
+    """A run frozen mid-way holds the lock (a second process is refused, --status shows it running);
+    after kill -9 of its process tree the next run takes the lock over and recomputes only what is missing."""
     folder, cfg_file = make_folder(tmp_path, names="abcdef")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "napari_mumatch.cli", "batch", str(folder), "-o", str(out), "--reference", "a",
            "--config", str(cfg_file), "--workers", "1", "-q"]
     env = dict(os.environ, PYTHONPATH=str(SRC))
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    done_at_kill: list[str] = []
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
             m = batch.read_manifest(out)
             if m and any(e["status"] == "done" for e in m["pairs"].values()):
-                break
-            time.sleep(0.02)
+                os.killpg(proc.pid, signal.SIGSTOP)  # freeze the whole tree while a pair is running
+                if list((out / "pairs").glob(".*.running")):
+                    break
+                os.killpg(proc.pid, signal.SIGCONT)
+            time.sleep(0.01)
+        assert proc.poll() is None, "the run finished before it could be interrupted"
+        second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2
+        assert second.stderr.count("\n") == 1
+        assert f"in use by another mumatch batch (pid {proc.pid} on " in second.stderr
+        status = status_text(out)
+        m = batch.read_manifest(out)
+        n_done = [e["status"] for e in m["pairs"].values()].count("done")
+        assert f"5 pairs: {n_done} done, 1 running, 0 failed, {4 - n_done} pending" in status
+        assert f"in progress: pid {proc.pid} on" in status
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     m = batch.read_manifest(out)  # still a consistent manifest
-    done_at_kill = [k for k, e in m["pairs"].items() if e["status"] == "done"]
-    assert 1 <= len(done_at_kill) < 5, "the run finished before it could be interrupted"
+    assert 1 <= [e["status"] for e in m["pairs"].values()].count("done") < 5
+    done_at_kill = [p.stem for p in (out / "pairs").glob("*.npz")]  # recorded in the manifest or not yet
     kept = {n: (out / "pairs" / f"{n}.csv").stat().st_mtime_ns for n in done_at_kill}
+    status = status_text(out)
+    assert "0 running" in status and "no run in progress" in status
 
-    rc = main(["batch", str(folder), "-o", str(out), "--reference", "a", "--config", str(cfg_file),
-               "--scheduler", client.scheduler.address, "-q"])
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        rc = main(["batch", str(folder), "-o", str(out), "--reference", "a", "--config", str(cfg_file),
+                   "--scheduler", client.scheduler.address, "-q"])
     assert rc == 0
+    assert f"taking over the lock of {out}: the run that held it is gone (pid {proc.pid} on" in stderr.getvalue()
     final = batch.read_manifest(out)
     assert all(e["status"] == "done" for e in final["pairs"].values()) and len(final["pairs"]) == 5
     assert {n: (out / "pairs" / f"{n}.csv").stat().st_mtime_ns for n in done_at_kill} == kept
-    assert not list((out / "pairs").glob(".*part*"))
+    assert not list((out / "pairs").glob(".*"))  # no temporary, no running marker
 
     clean = batch.run_batch(folder, tmp_path / "clean", ("reference", "a"), load_config(cfg_file), client=client)
     assert clean.done == 5
     for name in final["pairs"]:
         a, b = out / "pairs" / name, tmp_path / "clean" / "pairs" / name
-        assert a.with_suffix(".csv").read_bytes() == b.with_suffix(".csv").read_bytes()
-        with np.load(a.with_suffix(".npz")) as za, np.load(b.with_suffix(".npz")) as zb:
-            for k in ("p2p", "input_map", "fmap"):
-                np.testing.assert_array_equal(za[k], zb[k])
+        for ext in (".csv", ".npz"):
+            assert a.with_suffix(ext).read_bytes() == b.with_suffix(ext).read_bytes()
     assert json.loads((out / "manifest.json").read_text())["pairs"]["a__b"]["key"] == \
         clean.manifest["pairs"]["a__b"]["key"]

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from . import __version__
+from .cli_analysis import register as register_analysis
 from .engine.errors import MumatchError
 
 
@@ -39,6 +40,14 @@ class Progress:
 def say(args, *parts):
     if not getattr(args, "quiet", False):
         print(*parts, flush=True)
+
+
+def _warn(args, message: str):
+    """A one-line warning on stderr (above any progress bar), unless ``--quiet``."""
+    if not getattr(args, "quiet", False):
+        from tqdm import tqdm
+
+        tqdm.write(f"mumatch: warning: {message}", file=sys.stderr)
 
 
 def _parse_labels(text: str | None):
@@ -126,7 +135,8 @@ def cmd_prepare(args):
         for src, dst in targets:
             t0 = time.perf_counter()
             mesh = read_mesh(src)
-            prepared = prepare(mesh, cfg, progress=lambda s, n=src.stem: bar.update(1, postfix=f"{n}: {s}"))
+            prepared = prepare(mesh, cfg, progress=lambda s, n=src.stem: bar.update(1, postfix=f"{n}: {s}"),
+                               warn=lambda m: _warn(args, m))
             if prepared.from_cache:
                 bar.update(len(STAGES))
             write_mesh(dst, prepared.mesh)
@@ -250,7 +260,7 @@ def cmd_batch(args):
     cfg = _config(args)
     if args.dfm and not Path(args.dfm).is_file():
         raise MumatchError(f"--dfm {args.dfm}: no such model file.")
-    client = batch.make_client(args.workers, args.scheduler)
+    batch.pairs_for(args.folder, spec)  # bad pairs fail now, before a cluster starts
     bar = None
     failures = 0
 
@@ -259,18 +269,22 @@ def cmd_batch(args):
         if event == "start":
             bar = Progress(int(name), "pairs", args.quiet, unit="pair")
             return
+        if event == "prepared":
+            return
         failures += event == "failed"
         bar.update(1, postfix=f"{failures} failed" if failures else None)
 
-    try:
-        if args.dashboard:
-            say(args, f"dask dashboard: {client.dashboard_link}")
-        result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
-                                 force=args.force, progress=progress)
-    finally:
-        if bar is not None:
-            bar.close()
-        batch.close_client(client)
+    with batch.OutputLock(args.output) as lock:  # before starting a cluster: a second run fails at once
+        client = batch.make_client(args.workers, args.scheduler)
+        try:
+            if args.dashboard:
+                say(args, f"dask dashboard: {batch.dashboard_address(client)}")
+            result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
+                                     force=args.force, progress=progress, lock=lock)
+        finally:
+            if bar is not None:
+                bar.close()
+            batch.close_client(client)
     failed = [e for e in result.manifest["pairs"].values() if e["status"] == "failed"]
     for e in failed:
         print(f"  failed {e['source']} -> {e['target']}: {e['message']}", file=sys.stderr)
@@ -279,17 +293,9 @@ def cmd_batch(args):
 
 
 def _batch_status(out):
-    from .engine.batch import read_manifest, status_counts
+    from .engine.batch import status_report
 
-    manifest = read_manifest(out)
-    if manifest is None:
-        raise MumatchError(f"{out}: no readable manifest.json; is this a 'mumatch batch' output folder?")
-    c = status_counts(manifest)
-    print(f"{out}: {len(manifest['pairs'])} pairs: {c['done']} done, {c['failed']} failed, {c['pending']} pending "
-          f"(updated {manifest.get('updated', '?')})")
-    for e in manifest["pairs"].values():
-        if e["status"] == "failed":
-            print(f"  failed {e['source']} -> {e['target']}: {e['message']}")
+    print("\n".join(status_report(out)))
     return 0
 
 
@@ -404,11 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pairs", metavar="PAIRS.csv", help="CSV with columns source,target (file stems)")
     s.add_argument("--workers", type=int, default=2, metavar="N", help="local worker processes (default 2)")
     s.add_argument("--scheduler", metavar="ADDRESS", help="use a running dask scheduler (e.g. tcp://host:8786) instead")
-    s.add_argument("--dashboard", action="store_true", help="print the dask dashboard link")
+    s.add_argument("--dashboard", action="store_true", help="print the dask dashboard address (served if bokeh is "
+                   "installed)")
     s.add_argument("--dfm", metavar="MODEL.pt", help="a deep functional maps model from 'mumatch train'")
-    s.add_argument("--status", metavar="OUT", help="only print the done/failed/pending counts of OUT and the failures")
+    s.add_argument("--status", metavar="OUT", help="only print the done/running/failed/pending counts of OUT, "
+                   "the run in progress and the failures")
     common(s)
     s.set_defaults(func=cmd_batch)
+    register_analysis(sub, common)
     return p
 
 

@@ -1,14 +1,16 @@
-"""Batch correspondence of a folder of meshes on a dask.distributed cluster.
+"""Batch correspondence of a folder of meshes, on a dask.distributed cluster or in process.
 
-The main process builds the task list (one preparation per mesh, one match per
-pair), decides from ``OUT/manifest.json`` which pairs are already done, and
-submits the rest to a :class:`distributed.Client`. Workers receive file paths and
-the configuration as a plain dict (never arrays): a mesh task prepares one file
-into the shared cache, a pair task reads both files, loads their prepared forms
-from the cache, matches them and writes ``OUT/pairs/<source>__<target>.csv`` and
-``.npz`` atomically. Only the main process writes the manifest, atomically, after
-every completed task, so an interrupted run leaves a consistent manifest and
-rerunning the same command recomputes only what is missing, failed or stale.
+The main process takes the output folder's lock (:class:`OutputLock`), builds the task
+list (one preparation per mesh, one match per pair), decides from ``OUT/manifest.json``
+and the outputs' own stamps which pairs are already done, and runs the rest: on a
+:class:`distributed.Client`, or one after the other in the calling thread (``client=None``,
+for a GUI thread worker). Workers receive file paths and the configuration as a plain dict
+(never arrays): a mesh task prepares one file into the shared cache, a pair task reads both
+files, loads their prepared forms from the cache, matches them and writes
+``OUT/pairs/<source>__<target>.csv`` and ``.npz`` atomically, the NPZ last and stamped with
+the pair's key and the CSV's hash. Only the main process writes the manifest, atomically, so
+an interrupted run leaves a consistent folder and rerunning the same command recomputes
+only what is missing, failed or stale.
 
 ``distributed`` is imported lazily: the rest of the engine does not need it.
 """
@@ -16,10 +18,14 @@ rerunning the same command recomputes only what is missing, failed or stale.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import os
+import socket
+import sys
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,12 +33,15 @@ import numpy as np
 
 from .atomic import atomic_path, write_text
 from .config import Config, config_from_dict
-from .errors import MumatchError
+from .errors import CancelledError, MumatchError
 
 MANIFEST = "manifest.json"
+LOCK = ".lock"
+RUNNING = ".running"  # suffix of the marker a worker keeps beside a pair's outputs while computing it
 MANIFEST_FORMAT = 1
 # Sections that do not change a correspondence (grooming runs before, the cache only stores).
 _KEY_EXCLUDED_SECTIONS = ("groom", "cache")
+MANIFEST_INTERVAL = 1.0  # s between manifest rewrites (each costs ~0.1-0.3 s at 10,000 pairs)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -105,6 +114,23 @@ def read_pairs_csv(path: str | os.PathLike, names) -> list[tuple[str, str]]:
     return pairs
 
 
+def pairs_for(folder, pairs_spec) -> tuple[dict[str, Path], list[tuple[str, str]]]:
+    """The meshes of ``folder`` and the pairs of ``pairs_spec`` (see :func:`plan`); checks both."""
+    meshes = list_meshes(folder)
+    mode, arg = pairs_spec
+    if mode == "reference":
+        pairs = reference_pairs(meshes, arg)
+    elif mode == "all":
+        pairs = all_pairs(meshes)
+    elif mode == "csv":
+        pairs = read_pairs_csv(arg, meshes)
+    else:
+        raise MumatchError(f"unknown pairs mode {mode!r}.")
+    if not pairs:
+        raise MumatchError(f"{folder}: needs at least two meshes to match.")
+    return meshes, pairs
+
+
 def _few(names, n=5) -> str:
     names = sorted(names)
     return ", ".join(names[:n]) + (", ..." if len(names) > n else "")
@@ -169,13 +195,13 @@ def prepare_task(path: str, config: dict) -> dict:
     from .mesh_io import read_mesh
     from .prepare import prepare
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         prepared = prepare(read_mesh(path), config_from_dict(config))
     except Exception as exc:
         return {"ok": False, "message": _one_line(exc), "time": time.perf_counter() - t0}
-    return {"ok": True, "message": "", "time": time.perf_counter() - t0, "from_cache": prepared.from_cache,
-            "n_vertices": prepared.n_vertices}
+    return {"ok": True, "message": "", "time": time.perf_counter() - t0, "cpu": time.process_time() - c0,
+            "from_cache": prepared.from_cache, "n_vertices": prepared.n_vertices}
 
 
 _MODELS: dict = {}
@@ -184,42 +210,69 @@ _MODELS: dict = {}
 def _descriptors(model: str | None, cfg: Config):
     if not model:
         return None
-    if model not in _MODELS:  # one load per worker process
+    st = os.stat(model)
+    key = (model, st.st_mtime_ns, st.st_size, json.dumps(cfg.to_dict()["descriptors"], sort_keys=True))
+    if key not in _MODELS:  # one load per worker process (and again if the file is rewritten)
         from .dfm import load_for_config
 
-        _MODELS[model] = load_for_config(model, cfg)
-    return _MODELS[model]
+        _MODELS[key] = load_for_config(model, cfg)
+    return _MODELS[key]
 
 
 def pair_task(source_path: str, target_path: str, csv_path: str, npz_path: str, config: dict,
-              model: str | None = None, source_prep: dict | None = None, target_prep: dict | None = None) -> dict:
+              model: str | None = None, key: str = "", run: str = "", source_prep: dict | None = None,
+              target_prep: dict | None = None) -> dict:
     """Worker: match two mesh files (prepared forms from the cache), write the CSV and NPZ atomically.
 
-    ``source_prep`` / ``target_prep`` are the results of :func:`prepare_task` (dask passes them
-    once those tasks finish); a failed preparation fails the pair with its message.
+    The NPZ, written last, also holds the pair's ``key`` and the CSV's SHA-256 (see
+    :func:`finished_output`). ``source_prep`` / ``target_prep`` are the results of
+    :func:`prepare_task` (dask passes them once those tasks finish); a failed preparation
+    fails the pair with its message. ``run`` is the token of the :class:`OutputLock` of the run
+    that submitted the task: a task that outlives its run (dask cannot stop a running task when
+    a run is cancelled) writes nothing once another run holds the folder, or none does.
     """
     from .correspondence import write_csv
     from .match import match
     from .mesh_io import read_mesh
     from .prepare import prepare
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for prep, path in ((source_prep, source_path), (target_prep, target_path)):
         if prep is not None and not prep["ok"]:
             msg = prep["message"] if Path(path).name in prep["message"] else f"{Path(path).name}: {prep['message']}"
             return {"status": "failed", "message": msg, "time": 0.0}
     warnings: list[str] = []
+    marker, mine = running_marker(csv_path), f"{run} {socket.gethostname()} {os.getpid()}\n"
     try:
+        marker.write_text(mine)  # for --status; removed below
         cfg = config_from_dict(config)
         src, tgt = read_mesh(source_path), read_mesh(target_path)
         corr = match(prepare(src, cfg), prepare(tgt, cfg), cfg, descriptors=_descriptors(model, cfg),
                      warn=warnings.append)
+        lock = read_lock(Path(csv_path).parent.parent)
+        if run and (lock or {}).get("run") != run:
+            return {"status": "failed", "message": "cancelled: its run ended before it finished", "time": 0.0}
         write_csv(csv_path, corr.input_map, src.vertices, tgt.vertices)
-        write_npz(npz_path, corr.to_arrays())
+        stamp = {"batch_key": np.str_(key), "batch_csv_sha256": np.str_(file_sha256(csv_path))}
+        # stage timings go to the manifest: the archive holds only results, so a rerun gives the same bytes
+        write_npz(npz_path, {**dataclasses.replace(corr, timings={}).to_arrays(), **stamp})
     except Exception as exc:
         return {"status": "failed", "message": _one_line(exc), "time": time.perf_counter() - t0}
-    return {"status": "done", "message": "", "time": time.perf_counter() - t0, "distortion": float(corr.distortion),
-            "reflected": bool(corr.reflected), "bijective": bool(corr.bijective), "warnings": warnings}
+    finally:
+        try:
+            if marker.read_text() == mine:  # not the marker of a later run's task for this pair
+                marker.unlink()
+        except OSError:
+            pass
+    return {"status": "done", "message": "", "time": time.perf_counter() - t0, "cpu": round(time.process_time() - c0, 4),
+            "distortion": float(corr.distortion), "reflected": bool(corr.reflected), "bijective": bool(corr.bijective), "warnings": warnings,
+            "stages": {k: round(v, 4) for k, v in corr.timings.items()}}
+
+
+def running_marker(csv_path: str | os.PathLike) -> Path:
+    """``pairs/.<source>__<target>.running``: present while a worker computes that pair."""
+    csv_path = Path(csv_path)
+    return csv_path.with_name(f".{csv_path.stem}{RUNNING}")
 
 
 def write_npz(path: str | os.PathLike, arrays: dict) -> Path:
@@ -228,15 +281,6 @@ def write_npz(path: str | os.PathLike, arrays: dict) -> Path:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
     return Path(path)
-
-
-def npz_loads(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a readable correspondence archive (``allow_pickle=False``)."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {"input_map", "p2p", "distortion"} <= set(data.files) and data["input_map"].ndim == 1
-    except Exception:
-        return False
 
 
 # --- manifest -------------------------------------------------------------------------------------
@@ -257,18 +301,46 @@ def write_manifest(out: str | os.PathLike, manifest: dict) -> None:
     write_text(Path(out) / MANIFEST, json.dumps(manifest, indent=1, sort_keys=False) + "\n")
 
 
+def finished_output(csv_path: str | os.PathLike, npz_path: str | os.PathLike, key: str,
+                    unstamped: bool = False) -> dict | None:
+    """``{"distortion", "reflected"}`` of a pair whose outputs are complete and current, else None.
+
+    Complete and current: the NPZ (written after the CSV, both atomically) loads, carries
+    ``key`` and the SHA-256 of the CSV beside it. So a result finished just before an
+    interruption is recognised even if the manifest had not recorded it yet, and a CSV
+    rewritten by a later, interrupted run with other parameters is not taken as done.
+    With ``unstamped``, an archive without the stamp (written by :func:`write_npz` elsewhere)
+    passes when it loads and the CSV is not empty: the caller vouches for its key.
+    """
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            if not {"input_map", "p2p", "distortion"} <= set(z.files) or z["input_map"].ndim != 1:
+                return None
+            stats = {"distortion": float(z["distortion"]), "reflected": bool(z["reflected"])}
+            if "batch_key" not in z.files:
+                return stats if unstamped and os.path.getsize(csv_path) > 0 else None
+            if str(z["batch_key"]) != key:
+                return None
+            csv_sha = str(z["batch_csv_sha256"])
+        return stats if file_sha256(csv_path) == csv_sha else None
+    except Exception:  # missing, truncated, not an archive: not done
+        return None
+
+
 def is_done(entry: dict | None, key: str, out: Path) -> bool:
-    """A pair is done when its entry says so with the same key and both output files are sound."""
+    """A pair is done when its entry says so with the same key and its outputs are :func:`finished_output`."""
     if not entry or entry.get("status") != "done" or entry.get("key") != key:
         return False
-    csv_file, npz_file = out / entry["csv"], out / entry["npz"]
-    return csv_file.is_file() and csv_file.stat().st_size > 0 and npz_loads(npz_file)
+    return finished_output(out / entry["csv"], out / entry["npz"], key, unstamped=True) is not None
 
 
 def clean_partials(folder: Path) -> int:
-    """Remove temporaries left by an interrupted run (``atomic_path``'s ``.<stem>.*.part*``)."""
+    """Remove what an interrupted run left: ``atomic_path``'s ``.<stem>.*.part*`` and running markers.
+
+    Only call this while holding the folder's :class:`OutputLock` (they may be another run's).
+    """
     n = 0
-    for p in folder.glob(".*.part*"):
+    for p in [*folder.glob(".*.part*"), *folder.glob(f".*{RUNNING}")]:
         try:
             p.unlink()
             n += 1
@@ -282,6 +354,162 @@ def status_counts(manifest: dict) -> dict[str, int]:
     for e in manifest.get("pairs", {}).values():
         counts[e.get("status", "pending")] = counts.get(e.get("status", "pending"), 0) + 1
     return counts
+
+
+# --- one run per output folder -------------------------------------------------------------------
+
+
+def _process_start(pid: int) -> float | None:
+    """A process's start time (s since the epoch), None when there is no such process."""
+    import psutil  # a dependency of distributed
+
+    try:
+        return psutil.Process(pid).create_time()
+    except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
+        return None
+
+
+def lock_holder_alive(info: dict) -> bool | None:
+    """True if the run described by a lock file's ``info`` still runs, False if not, None when it
+    ran on another host (it cannot be checked from here)."""
+    if info.get("host") != socket.gethostname():
+        return None
+    started = _process_start(int(info.get("pid", -1)))
+    return started is not None and abs(started - float(info.get("process_start", started))) < 1.0
+
+
+def describe_lock(info: dict) -> str:
+    return (f"pid {info.get('pid', '?')} on {info.get('host', '?')}, started {info.get('started', '?')}: "
+            f"{info.get('command', '?')}")
+
+
+def read_lock(out: str | os.PathLike) -> dict | None:
+    """The contents of ``OUT/.lock`` (who runs or last ran there), None when there is none."""
+    try:
+        info = json.loads((Path(out) / LOCK).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) else None
+
+
+class OutputLock:
+    """Exclusive use of an output folder by one run, through ``OUT/.lock``.
+
+    On Linux/macOS the file is held with ``fcntl.flock``, which the kernel releases when the
+    process dies (even by ``kill -9``), so a lock is never stale; elsewhere it is created with
+    ``O_CREAT | O_EXCL`` and one left by a process that no longer runs on this host is taken over.
+    The file records the holder (pid, host, start time, command) for the other run's error
+    message and ``--status``. (Not the ``filelock`` package: it neither records nor names the holder.)
+
+    Parameters
+    ----------
+    out : path
+        The output folder (created if missing).
+    warn : callable(str), optional
+        Told when the lock of a run that is gone is taken over (default: print to stderr).
+    """
+
+    def __init__(self, out, warn=None):
+        self.path = Path(out) / LOCK
+        self.warn = warn or (lambda msg: print(f"mumatch: {msg}", file=sys.stderr))
+        self._fd = None
+        self.token = ""
+
+    def __enter__(self) -> "OutputLock":
+        self._made = not self.path.parent.exists()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            fcntl = None
+        self._flocked = fcntl is not None
+        old = self._flock(fcntl) if fcntl else self._exclusive()
+        if old:
+            self.warn(f"taking over the lock of {self.path.parent}: the run that held it is gone "
+                      f"({describe_lock(old)}).")
+        start = _process_start(os.getpid())
+        self.token = os.urandom(8).hex()
+        info = {"run": self.token, "pid": os.getpid(), "host": socket.gethostname(),
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "process_start": start if start is not None else time.time(), "command": " ".join(sys.argv)}
+        os.ftruncate(self._fd, 0)
+        os.lseek(self._fd, 0, os.SEEK_SET)
+        os.write(self._fd, json.dumps(info).encode())
+        return self
+
+    def _busy(self, info: dict | None) -> MumatchError:
+        who = describe_lock(info) if info else "unknown run"
+        return MumatchError(f"{self.path.parent} is in use by another mumatch batch ({who}); wait for it to end, "
+                            "or write to another output folder.")
+
+    def _flock(self, fcntl) -> dict | None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise self._busy(read_lock(self.path.parent)) from None
+            try:  # the previous holder may have unlinked the file between our open and flock
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self._fd = fd
+                return read_lock(self.path.parent)  # left behind by a killed run
+            os.close(fd)
+
+    def _exclusive(self) -> dict | None:  # pragma: no cover - where fcntl is missing
+        for _ in range(2):
+            try:
+                self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                return None
+            except FileExistsError:
+                old = read_lock(self.path.parent)
+                if not old or lock_holder_alive(old) is not False:
+                    raise self._busy(old) from None
+                self.path.unlink(missing_ok=True)
+                self.warn(f"taking over the lock of {self.path.parent}: the run that held it is gone "
+                          f"({describe_lock(old)}).")
+        raise self._busy(read_lock(self.path.parent))
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            if self._flocked:
+                self.path.unlink(missing_ok=True)  # while still holding it: see the inode check in _flock
+            os.close(self._fd)
+            if not self._flocked:  # pragma: no cover - Windows cannot remove an open file
+                self.path.unlink(missing_ok=True)
+            self._fd = None
+            if self._made and not any(self.path.parent.iterdir()):
+                self.path.parent.rmdir()  # a run refused before writing anything leaves no empty folder
+
+
+def status_report(out: str | os.PathLike) -> list[str]:
+    """Lines describing an output folder: pair counts (done, running, failed, pending), the run in
+    progress if any, and every failure with its message (``mumatch batch --status``)."""
+    out = Path(out)
+    manifest = read_manifest(out)
+    if manifest is None:
+        raise MumatchError(f"{out}: no readable manifest.json; is this a 'mumatch batch' output folder?")
+    info = read_lock(out)
+    alive = lock_holder_alive(info) if info else False
+    running = set()
+    if alive is not False:
+        running = {p.name[1:-len(RUNNING)] for p in (out / "pairs").glob(f".*{RUNNING}")}
+    c = status_counts(manifest)
+    n_run = sum(1 for n, e in manifest["pairs"].items() if n in running and e["status"] != "done")
+    lines = [f"{out}: {len(manifest['pairs'])} pairs: {c['done']} done, {n_run} running, {c['failed']} failed, "
+             f"{c['pending'] - n_run} pending (updated {manifest.get('updated', '?')})"]
+    if alive:
+        lines.append(f"  in progress: {describe_lock(info)}")
+    elif alive is None:
+        lines.append(f"  locked by a run on another host (cannot check it from here): {describe_lock(info)}")
+    elif c["pending"]:
+        lines.append("  no run in progress; rerun the same command to finish the pending pairs")
+    lines += [f"  failed {e['source']} -> {e['target']}: {e['message']}"
+              for e in manifest["pairs"].values() if e["status"] == "failed"]
+    return lines
 
 
 # --- the run --------------------------------------------------------------------------------------
@@ -309,18 +537,8 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
     failed or stale (all of them with ``force``).
     """
     out = Path(out)
-    meshes = list_meshes(folder)
+    meshes, pairs = pairs_for(folder, pairs_spec)
     mode, arg = pairs_spec
-    if mode == "reference":
-        pairs = reference_pairs(meshes, arg)
-    elif mode == "all":
-        pairs = all_pairs(meshes)
-    elif mode == "csv":
-        pairs = read_pairs_csv(arg, meshes)
-    else:
-        raise MumatchError(f"unknown pairs mode {mode!r}.")
-    if not pairs:
-        raise MumatchError(f"{folder}: needs at least two meshes to match.")
     used = sorted({n for p in pairs for n in p})
     hashes = {n: file_sha256(meshes[n]) for n in used}
     versions = package_versions()
@@ -334,12 +552,16 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
         if name in entries:  # "a__b" + "c" and "a" + "b__c"
             raise MumatchError(f"pairs ({s}, {t}) and another both give the output name {name!r}; rename a mesh.")
         key = pair_key(hashes[s], hashes[t], params, versions, model_hash)
+        entry = {"source": s, "target": t, "status": "pending", "key": key, "csv": f"pairs/{name}.csv",
+                 "npz": f"pairs/{name}.npz", "time": None, "distortion": None, "reflected": None, "message": ""}
         if not force and is_done(old_pairs.get(name), key, out):
             entries[name] = dict(old_pairs[name])
             continue
-        entries[name] = {"source": s, "target": t, "status": "pending", "key": key,
-                         "csv": f"pairs/{name}.csv", "npz": f"pairs/{name}.npz", "time": None,
-                         "distortion": None, "reflected": None, "message": ""}
+        found = None if force else finished_output(out / entry["csv"], out / entry["npz"], key)
+        if found is not None:  # finished after the manifest's last rewrite
+            entries[name] = {**entry, **found, "status": "done", "recovered": True}
+            continue
+        entries[name] = entry
         todo.append(name)
     manifest = {
         "format": MANIFEST_FORMAT, "folder": str(Path(folder).resolve()),
@@ -350,6 +572,20 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
         "pairs": entries,
     }
     return manifest, meshes, todo
+
+
+def load_results(out: str | os.PathLike, manifest: dict | None = None) -> dict:
+    """The :class:`~.correspondence.Correspondence` of every done pair of ``out``, by pair name."""
+    from .correspondence import Correspondence
+
+    out = Path(out)
+    manifest = manifest or read_manifest(out) or {}
+    results = {}
+    for name, e in manifest.get("pairs", {}).items():
+        if e.get("status") == "done":
+            with np.load(out / e["npz"], allow_pickle=False) as z:
+                results[name] = Correspondence.from_arrays(dict(z))
+    return results
 
 
 def with_cache_folder(config: Config, out) -> Config:
@@ -382,6 +618,17 @@ def make_client(workers: int = 2, scheduler: str | None = None):
     return client
 
 
+def dashboard_address(client) -> str:
+    """The dask dashboard's address, with a note when this process's own cluster cannot serve it."""
+    link = client.dashboard_link
+    if getattr(client, "_mumatch_owns_cluster", False):
+        try:
+            import bokeh  # noqa: F401  (the dashboard's web pages need it)
+        except ImportError:
+            return f"{link} (not served: pip install 'bokeh>=3.1' to see it)"
+    return link
+
+
 def close_client(client) -> None:
     cluster = client.cluster if getattr(client, "_mumatch_owns_cluster", False) else None
     client.close()
@@ -389,84 +636,176 @@ def close_client(client) -> None:
         cluster.close()
 
 
-def run_batch(folder, out, pairs_spec, config: Config | None = None, client=None, model: str | None = None,
-              force: bool = False, progress=None) -> BatchResult:
-    """Match the pairs of a folder of meshes on a dask client, resuming from ``OUT/manifest.json``.
+@dataclass
+class BatchEvent:
+    """What :func:`iter_batch` yields: ``kind`` is ``"start"``, ``"prepared"``, ``"done"`` or ``"failed"``.
+
+    ``done`` / ``total`` count the pairs of this run; ``name`` is the pair (or mesh, for
+    ``"prepared"``); ``entry`` its manifest entry (or input entry).
+    """
+
+    kind: str
+    name: str
+    done: int
+    total: int
+    entry: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def text(self) -> str:
+        return f"{self.kind} {self.name} ({self.done}/{self.total})"
+
+
+def iter_batch(folder, out, pairs_spec, config: Config | None = None, client=None, model: str | None = None,
+               force: bool = False, should_stop=None, lock: OutputLock | None = None):
+    """Match the pairs of a folder of meshes, resuming from ``OUT/manifest.json``; a generator.
+
+    Yields a :class:`BatchEvent` at the start and after every finished task, and returns the
+    :class:`BatchResult` (``result = yield from iter_batch(...)``): the shape of a napari
+    generator thread worker. :func:`run_batch` is the same with a callback.
 
     Parameters
     ----------
     folder : path
         Folder of mesh files; names are file stems.
     out : path
-        Output folder: ``pairs/<source>__<target>.csv|.npz``, ``manifest.json``, and ``cache/``
-        unless ``config.cache.folder`` names another (shared) cache folder.
+        Output folder: ``pairs/<source>__<target>.csv|.npz``, ``manifest.json``, ``.lock``, and
+        ``cache/`` unless ``config.cache.folder`` names another (shared) cache folder.
     pairs_spec : tuple
         ``("reference", NAME)``, ``("all", None)`` or ``("csv", PATH)``.
     config : Config, optional
-    client : distributed.Client
-        Where tasks run (see :func:`make_client`).
+    client : distributed.Client, optional
+        Where tasks run (see :func:`make_client`). None runs every task here, one after the
+        other, in the calling thread (no dask needed; BLAS uses its usual threads).
     model : path, optional
         A deep functional maps model (``mumatch train``) replacing the HKS/WKS descriptors.
     force : bool
         Recompute every pair, even those already done.
-    progress : callable(event: str, name: str, entry: dict), optional
-        Called in the main process with ``"start"`` (name = number of pairs to compute, as str)
-        and after each pair (``"done"`` or ``"failed"``).
+    should_stop : callable() -> bool, optional
+        Polled between tasks (and every 0.1 s while waiting on a client); when it returns
+        True the outstanding tasks are cancelled and :class:`CancelledError` is raised. Pairs
+        finished so far are recorded as done.
+    lock : OutputLock, optional
+        An already held lock of ``out`` (the CLI takes it before starting a cluster); by
+        default the run takes it itself. A second run on the same ``out`` raises MumatchError.
     """
-    from distributed import as_completed
-
-    if client is None:
-        raise ValueError("run_batch needs a distributed.Client (see make_client).")
     out = Path(out)
     config = with_cache_folder(config or Config(), out)
-    (out / "pairs").mkdir(parents=True, exist_ok=True)
-    clean_partials(out / "pairs")
-    manifest, meshes, todo = plan(folder, out, pairs_spec, config, model, force)
-    write_manifest(out, manifest)
-    skipped = len(manifest["pairs"]) - len(todo)
+    with nullcontext(lock) if lock is not None else OutputLock(out) as lock:
+        (out / "pairs").mkdir(parents=True, exist_ok=True)
+        clean_partials(out / "pairs")
+        manifest, meshes, todo = plan(folder, out, pairs_spec, config, model, force)
+        write_manifest(out, manifest)
+        skipped = len(manifest["pairs"]) - len(todo)
+        yield BatchEvent("start", "", 0, len(todo))
+        if not todo:
+            return BatchResult(0, 0, skipped, manifest, out)
+        preps, pairs = _task_args(manifest, meshes, todo, out, config.to_dict(), model, lock.token)
+        stop = should_stop or (lambda: False)
+        last = time.monotonic()
+
+        def save(now: float) -> float:  # at most every MANIFEST_INTERVAL: outputs carry their own stamp
+            if now - last < MANIFEST_INTERVAL:
+                return last
+            write_manifest(out, manifest)
+            return now
+
+        tasks = _dask_tasks(client, preps, pairs, stop) if client is not None else _local_tasks(preps, pairs, stop)
+        done = failed = 0
+        try:
+            for kind, name, r in tasks:
+                if kind == "prepare":
+                    entry = manifest["inputs"][name]
+                    entry.update(prepared=bool(r.get("ok")), message=r.get("message", ""),
+                                 prepare_time=round(r.get("time", 0.0), 4), prepare_cpu=round(r.get("cpu", 0.0), 4))
+                    last = save(time.monotonic())
+                    yield BatchEvent("prepared", name, done + failed, len(todo), entry)
+                    continue
+                entry = manifest["pairs"][name]
+                entry.update(status=r["status"], time=round(r["time"], 4), message=r["message"],
+                             distortion=r.get("distortion"), reflected=r.get("reflected"))
+                for extra in ("cpu", "warnings", "stages"):
+                    if r.get(extra):
+                        entry[extra] = r[extra]
+                done += r["status"] == "done"
+                failed += r["status"] == "failed"
+                last = save(time.monotonic())
+                yield BatchEvent(r["status"], name, done + failed, len(todo), entry)
+        finally:
+            tasks.close()  # cancels what is still queued on the cluster
+            write_manifest(out, manifest)  # every finished task is recorded, the rest stays pending
+    return BatchResult(done, failed, skipped, manifest, out)
+
+
+def run_batch(folder, out, pairs_spec, config: Config | None = None, client=None, model: str | None = None,
+              force: bool = False, progress=None, should_stop=None, lock: OutputLock | None = None) -> BatchResult:
+    """:func:`iter_batch` run to its end, calling ``progress(kind, name, entry)`` for every event.
+
+    For ``"start"``, ``name`` is the number of pairs to compute, as a str. See :func:`iter_batch`
+    for the other parameters.
+    """
+    gen = iter_batch(folder, out, pairs_spec, config, client, model, force, should_stop, lock)
     progress = progress or (lambda *a: None)
-    progress("start", str(len(todo)), {})
-    if not todo:
-        return BatchResult(0, 0, skipped, manifest, out)
-    cfg = config.to_dict()
+    while True:
+        try:
+            ev = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        progress(ev.kind, str(ev.total) if ev.kind == "start" else ev.name, ev.entry)
+
+
+def _task_args(manifest, meshes, todo, out: Path, cfg: dict, model, run: str):
+    """Arguments of the preparation tasks (by mesh) and pair tasks (by pair): paths and plain dicts."""
     model = str(Path(model).resolve()) if model else None
     needed = sorted({manifest["pairs"][n][k] for n in todo for k in ("source", "target")})
-    preps = {n: client.submit(prepare_task, str(meshes[n].resolve()), cfg, key=f"prepare-{n}-{_tok()}")
-             for n in needed}
-    futures = {}
+    preps = {n: (str(meshes[n].resolve()), cfg) for n in needed}
+    pairs = {}
     for name in todo:
         e = manifest["pairs"][name]
-        s, t = e["source"], e["target"]
-        f = client.submit(pair_task, str(meshes[s].resolve()), str(meshes[t].resolve()),
-                          str((out / e["csv"]).resolve()), str((out / e["npz"]).resolve()), cfg, model,
-                          preps[s], preps[t], key=f"pair-{name}-{_tok()}")
-        futures[f] = name
-    done = failed = 0
+        paths = [str(meshes[e["source"]].resolve()), str(meshes[e["target"]].resolve()),
+                 str((out / e["csv"]).resolve()), str((out / e["npz"]).resolve())]
+        pairs[name] = (e["source"], e["target"], (*paths, cfg, model, e["key"], run))
+    return preps, pairs
+
+
+def _local_tasks(preps, pairs, stop):
+    """Every task in this thread: preparations first, then pairs; yields ``(kind, name, result)``."""
+    results = {}
+    for name, args in preps.items():
+        if stop():
+            raise CancelledError(f"cancelled after preparing {len(results)} of {len(preps)} meshes.")
+        results[name] = prepare_task(*args)
+        yield "prepare", name, results[name]
+    for i, (name, (s, t, args)) in enumerate(pairs.items()):
+        if stop():
+            raise CancelledError(f"cancelled after {i} of {len(pairs)} pairs.")
+        yield "pair", name, pair_task(*args, results[s], results[t])
+
+
+def _dask_tasks(client, preps, pairs, stop):
+    """Submit every task to ``client``; yields ``(kind, name, result)`` as tasks complete."""
+    from distributed import as_completed
+
+    pf = {n: client.submit(prepare_task, *a, key=f"prepare-{n}-{_tok()}") for n, a in preps.items()}
+    futures = {f: ("prepare", n) for n, f in pf.items()}
+    for name, (s, t, args) in pairs.items():
+        futures[client.submit(pair_task, *args, pf[s], pf[t], key=f"pair-{name}-{_tok()}")] = ("pair", name)
+    by_key = {f.key: v for f, v in futures.items()}
+    ac = as_completed(list(futures))
     try:
-        for fut in as_completed(list(preps.values()) + list(futures)):
-            if fut not in futures:  # a preparation: record it in the inputs
-                name = next(n for n, f in preps.items() if f is fut or f.key == fut.key)
-                r = _result(fut)
-                manifest["inputs"][name].update(prepared=bool(r.get("ok")), message=r.get("message", ""),
-                                                prepare_time=round(r.get("time", 0.0), 4))
-                write_manifest(out, manifest)
+        while not ac.is_empty():
+            ready = ac.next_batch(block=False)
+            if not ready:
+                if stop():
+                    raise CancelledError(f"cancelled with {ac.count()} tasks left.")
+                time.sleep(0.1)
                 continue
-            name = futures[fut]
-            result = _result(fut)
-            entry = manifest["pairs"][name]
-            entry.update(status=result["status"], time=round(result["time"], 4), message=result["message"],
-                         distortion=result.get("distortion"), reflected=result.get("reflected"))
-            if result.get("warnings"):
-                entry["warnings"] = result["warnings"]
-            done += result["status"] == "done"
-            failed += result["status"] == "failed"
-            write_manifest(out, manifest)
-            progress(result["status"], name, entry)
-    except BaseException:
-        client.cancel(list(futures) + list(preps.values()))
-        write_manifest(out, manifest)  # finished pairs are recorded, the rest stays pending
-        raise
-    return BatchResult(done, failed, skipped, manifest, out)
+            for i, fut in enumerate(ready):
+                kind, name = by_key[fut.key]
+                yield kind, name, _result(fut)
+                if (i + 1 < len(ready) or not ac.is_empty()) and stop():
+                    raise CancelledError(f"cancelled with {ac.count() + len(ready) - i - 1} tasks left.")
+    finally:
+        client.cancel(list(futures))
 
 
 def _tok() -> str:
