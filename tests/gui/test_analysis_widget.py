@@ -36,6 +36,7 @@ from .conftest import run_to_end
 BUMP = 0
 PERMS = 199
 N_PER_GROUP = 6
+SUBDIVISIONS = 2  # 162 vertices: enough to place the bump, small enough for a fast morph
 
 
 def synthetic_record(seed: int = 0, bump: float = 0.15) -> MatchRecord:
@@ -45,7 +46,7 @@ def synthetic_record(seed: int = 0, bump: float = 0.15) -> MatchRecord:
     from napari_mumatch.engine.config import Config
     from napari_mumatch.engine.mesh import Mesh
 
-    base = ellipsoid_mesh((1.0, 0.7, 0.5), 3)
+    base = ellipsoid_mesh((1.0, 0.7, 0.5), SUBDIVISIONS)
     V, F = base.vertices, base.faces
     rng = np.random.default_rng(seed)
     u = V / np.linalg.norm(V, axis=1, keepdims=True)
@@ -126,15 +127,22 @@ def test_time_surface_data_stacks_frames():
 
 
 # --------------------------------------------------------------------------- widgets
+#
+# The widgets run here are opened as napari opens them from the Plugins menu
+# (``add_plugin_dock_widget``): they get napari's proxied viewer, and every layer read
+# through it is a new proxy object (``is`` between two reads of one layer is False).
+# Private attribute access through the proxy (napari's FutureWarning) fails these tests.
+# Constructing the widgets directly is covered by test_buttons_need_match_results.
+
+NO_PRIVATE_ACCESS = pytest.mark.filterwarnings("error:Private attribute access:FutureWarning")
+WIDGET_PERMS = 99  # the widget's test equals the engine's for the same permutations: any number will do
 
 
-@pytest.fixture
-def analysis_widget(make_napari_viewer, records):
-    viewer = make_napari_viewer()
-    widget = AnalysisWidget(viewer)
-    widget._perms.value, widget._seed.value = PERMS, 3
-    viewer.window.add_dock_widget(widget, name="Shape analysis")
-    return viewer, widget
+def plugin_widget(viewer, name: str, cls: str):
+    _, widget = viewer.window.add_plugin_dock_widget("napari-mumatch", name)
+    assert type(widget).__name__ == cls
+    assert type(widget._viewer).__name__ == "PublicOnlyProxy"  # what a Plugins-menu widget gets
+    return widget
 
 
 def test_buttons_need_match_results(make_napari_viewer, records, record):
@@ -154,9 +162,20 @@ def test_buttons_need_match_results(make_napari_viewer, records, record):
     assert widget.record is again and widget.groups() == groups_of(record.result.names)  # groups kept
 
 
-def test_widget_analysis_equals_engine(analysis_widget, record, qtbot):
-    viewer, widget = analysis_widget
+@NO_PRIVATE_ACCESS
+def test_widget_analysis_equals_engine(make_napari_viewer, records, record, qtbot, monkeypatch):
+    viewer = make_napari_viewer()
+    widget = plugin_widget(viewer, "Shape analysis", "AnalysisWidget")
+    widget._perms.value, widget._seed.value = WIDGET_PERMS, 3
     assert widget.record is record
+
+    # a bad pattern is a one-line notification and changes nothing
+    errors = []
+    monkeypatch.setattr("napari.utils.notifications.show_error", errors.append)
+    widget._pattern.value = "("
+    widget.apply_pattern()
+    assert len(errors) == 1 and "\n" not in errors[0] and widget.groups() == ["all"] * 12
+
     widget._pattern.value = r"^(wt|mut)_"
     widget.apply_pattern()
     groups = groups_of(record.result.names)
@@ -167,7 +186,7 @@ def test_widget_analysis_equals_engine(analysis_widget, record, qtbot):
     qtbot.waitUntil(lambda: not widget.running, timeout=20000)
 
     aligned = aligned_shapes(record.result)
-    expected = st.procrustes_anova(aligned, groups, n_permutations=PERMS, seed=3)
+    expected = st.procrustes_anova(aligned, groups, n_permutations=WIDGET_PERMS, seed=3)
     got = widget.analysis.anova
     assert got["F"] == pytest.approx(expected["F"]) and got["p_value"] == expected["p_value"]
     assert got["R2"] == pytest.approx(expected["R2"])
@@ -199,31 +218,41 @@ def test_widget_analysis_equals_engine(analysis_widget, record, qtbot):
     qtbot.waitUntil(lambda: np.allclose(mode.vertices, both, atol=1e-9), timeout=2000)
     np.testing.assert_allclose(combined_mode_shape(widget.analysis.pca, [-1.5, 2.0]), both)
 
+    # a second run replaces the analysis layers (found again through the proxy), and the new ones follow
+    # the sliders and the kind
+    widget._kind.value = "signed normal"
+    widget.run()
+    qtbot.waitUntil(lambda: not widget.running, timeout=20000)
+    ours = [la for la in viewer.layers if la.name.startswith("analysis: ")]
+    assert len(ours) == 3 and all(la.metadata["mumatch_analysis"] == record.key for la in ours)
+    mode = viewer.layers["analysis: mode shape"]
+    np.testing.assert_allclose(mode.vertices, pca.mean)
+    widget._sliders[0].value = 1.0
+    qtbot.waitUntil(lambda: np.allclose(mode.vertices, st.mode_shape(pca.mean, pca.modes, pca.stds, 0, 1.0),
+                                        atol=1e-9), timeout=2000)
+    widget._kind.value = "length"
+    np.testing.assert_allclose(viewer.layers["analysis: difference mut - wt"].vertex_values, length)
 
-def test_bad_pattern_is_a_one_line_notification(analysis_widget, monkeypatch):
-    _, widget = analysis_widget
-    errors = []
-    monkeypatch.setattr("napari.utils.notifications.show_error", errors.append)
-    widget._pattern.value = "("
-    widget.apply_pattern()
-    assert len(errors) == 1 and "\n" not in errors[0] and widget.groups() == ["all"] * 12
 
+@NO_PRIVATE_ACCESS
+def test_morph_layer_scrubs_from_source_to_aligned_target(make_napari_viewer, records, record, qtbot, tmp_path,
+                                                          monkeypatch):
+    from napari_mumatch.engine.morph import morph, rigid_align
 
-@pytest.fixture
-def morph_widget(make_napari_viewer, records, record):
     viewer = make_napari_viewer()
     ref = record.inputs[record.reference]
     viewer.add_surface((ref.vertices, ref.faces), name=record.reference)
-    widget = MorphWidget(viewer)
-    viewer.window.add_dock_widget(widget, name="Morph")
-    return viewer, widget
-
-
-def test_morph_layer_scrubs_from_source_to_aligned_target(morph_widget, record, qtbot, tmp_path):
-    from napari_mumatch.engine.morph import morph, rigid_align
-
-    viewer, widget = morph_widget
+    widget = plugin_widget(viewer, "Morph", "MorphWidget")
     assert widget._source.value == "wt_00" and widget._target.value == "mut_05"
+
+    # the same surface twice is a one-line notification and adds nothing
+    errors = []
+    monkeypatch.setattr("napari.utils.notifications.show_error", errors.append)
+    widget._target.value = widget._source.value
+    widget.run()
+    qtbot.waitUntil(lambda: not widget.running, timeout=20000)
+    assert len(errors) == 1 and "same surface" in errors[0] and widget.layer is None
+
     widget._target.value = "mut_02"
     widget._steps.value = 4
     widget.run()
@@ -241,9 +270,10 @@ def test_morph_layer_scrubs_from_source_to_aligned_target(morph_widget, record, 
     assert len(layer._view_faces) == len(record.result.faces)
     np.testing.assert_allclose(layer._view_vertices, frame_vertices(layer.vertices, N, 2)[:, -3:])
     iio = pytest.importorskip("imageio.v3")
-    assert widget._gif_btn.enabled
+    assert widget._gif_btn.enabled  # the morph layer is found in the viewer through the proxy
     viewer.layers[record.reference].visible = False
     viewer.window.show()
+    viewer.window.resize(480, 360)  # the GIF needs distinct frames, not a big canvas (software GL)
     viewer.reset_view()
     path = widget.save_gif(tmp_path / "morph.gif")
     assert iio.imread(path, index=None).shape[0] == 5  # distinct frames (GIF writers merge equal ones)
@@ -252,23 +282,6 @@ def test_morph_layer_scrubs_from_source_to_aligned_target(morph_widget, record, 
         widget.save_gif(path)
 
 
-def test_morph_same_surface_is_a_notification(morph_widget, qtbot, monkeypatch):
-    viewer, widget = morph_widget
-    errors = []
-    monkeypatch.setattr("napari.utils.notifications.show_error", errors.append)
-    widget._target.value = widget._source.value
-    widget.run()
-    qtbot.waitUntil(lambda: not widget.running, timeout=20000)
-    assert len(errors) == 1 and "same surface" in errors[0] and widget.layer is None
-
-
 def test_morph_pair_rejects_unknown_names(record):
     with pytest.raises(MumatchError, match="not a surface"):
         run_to_end(morph_pair(record.result, "wt_00", "nobody"))
-
-
-@pytest.mark.parametrize("name, cls", [("Shape analysis", "AnalysisWidget"), ("Morph", "MorphWidget")])
-def test_widgets_open_from_plugin_menu(make_napari_viewer, name, cls):
-    viewer = make_napari_viewer()
-    _, widget = viewer.window.add_plugin_dock_widget("napari-mumatch", name)
-    assert type(widget).__name__ == cls

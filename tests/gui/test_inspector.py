@@ -172,6 +172,38 @@ def test_colour_toggle_transfers_the_function(make_napari_viewer, record):
     assert np.all(viewer.layers["inspect tgt"].vertex_values == 1)
 
 
+def test_distortion_toggle_colours_by_the_engine_values(make_napari_viewer, record, qtbot):
+    from napari_mumatch.engine.quality import local_distortion
+
+    viewer = make_napari_viewer()
+    widget = InspectorWidget(viewer)
+    widget.show_pair(record.key, "tgt")
+    widget._colour.value = True
+    widget._distortion.value = True  # the two colourings exclude each other
+    assert not widget._colour.value
+    src, tgt = viewer.layers["inspect ref"], viewer.layers["inspect tgt"]
+    ref_mesh, tgt_mesh = record.inputs["ref"], record.inputs["tgt"]
+    imap = record.result.correspondences["tgt"].input_map
+    expected = local_distortion(ref_mesh.vertices, ref_mesh.faces, tgt_mesh.vertices, tgt_mesh.faces, imap)
+    assert np.all(np.isfinite(expected)) and np.ptp(expected) > 0
+    qtbot.waitUntil(lambda: not widget.computing and np.allclose(src.vertex_values, expected), timeout=10000)
+    np.testing.assert_allclose(tgt.vertex_values, expected[widget.inverse])  # pulled back through the map
+    assert src.contrast_limits == pytest.approx((0.0, np.percentile(expected, 99)))
+    assert "local distortion: median" in widget._status.value
+    vertex = int(np.argmax(ref_mesh.vertices[:, 0]))
+    widget._last = 0.0
+    widget._on_mouse(viewer, ray_event(src, vertex))
+    assert widget._status.value.endswith(f"local distortion {expected[vertex]:.3g}")
+    # kept per pair: toggling again colours at once, without a new worker
+    widget._distortion.value = False
+    assert np.all(src.vertex_values == 1)
+    widget._distortion.value = True
+    assert not widget.computing
+    np.testing.assert_allclose(src.vertex_values, expected)
+    widget._colour.value = True
+    assert not widget._distortion.value and src.contrast_limits == pytest.approx((0.0, 1.0))
+
+
 def test_throttled_move_is_answered_later(make_napari_viewer, record, qtbot):
     """A move inside the throttle interval is not dropped: the last one is answered when it ends."""
     viewer = make_napari_viewer()

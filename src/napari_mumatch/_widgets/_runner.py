@@ -11,6 +11,14 @@ Responsiveness: the worker computes everything, including the layer-data tuples
 one per event-loop turn (:meth:`WorkerRunner.add_layers_stepwise`), because adding one
 napari layer costs tens of milliseconds (its vispy visual, layer list, controls) and
 adding eight in one callback froze the window for about a second (benchmarks/napari_gui.py).
+
+Progress is throttled: a worker may yield thousands of steps, and each update of the
+progress bar and the status label costs a relayout and repaint (about 100 ms each on
+this machine under load, benchmarks/napari_gui.py), so the widgets are updated at most
+once per :data:`PROGRESS_INTERVAL_MS` (superqt's ``qthrottled``, leading and trailing:
+the first step at once, then the latest one), and the last step is always shown before
+the run's result is handled. The progress callbacks only store the step (a small object
+with two ints and a text): no array work on the main thread.
 """
 
 from __future__ import annotations
@@ -18,6 +26,8 @@ from __future__ import annotations
 import importlib
 
 from ._worker import Failed, guarded
+
+PROGRESS_INTERVAL_MS = 100  # at most one progress-bar / status update per interval
 
 # Modules the workers use, imported lazily by the engine. Imported by a worker thread they hold
 # the GIL while their extension libraries load (vtk through pyvista: seconds), which froze the Qt
@@ -27,6 +37,9 @@ GROOM_MODULES = ("napari_mumatch.engine.grooming", "napari_mumatch.engine.resamp
 MATCH_MODULES = ("napari_mumatch.engine.cache", "napari_mumatch.engine.prepare", "napari_mumatch.engine.match",
                  "napari_mumatch.engine.collection", "napari_mumatch.engine.procrustes", "robust_laplacian",
                  "potpourri3d", "cholespy", "threadpoolctl", "lapjv", "platformdirs", "scipy.optimize")
+ANALYSIS_MODULES = ("napari_mumatch.engine.procrustes", "napari_mumatch.engine.statistics", "scipy.stats", "igl")
+MORPH_MODULES = ("napari_mumatch.engine.morph", "scipy.optimize", "threadpoolctl")
+INSPECTOR_MODULES = ("napari_mumatch.engine.quality",)
 
 
 def preload(modules) -> list[str]:
@@ -49,9 +62,10 @@ class WorkerRunner:
         worker = create_worker(guarded, generator, _start_thread=False)
         run.worker = worker
         worker.yielded.connect(lambda p, run=run: self._on_progress(run, p))
-        worker.returned.connect(lambda result, run=run: self._on_returned(run, result))
-        worker.finished.connect(lambda run=run: self._on_finished(run))
+        worker.returned.connect(lambda result, run=run: (self.flush_progress(), self._on_returned(run, result)))
+        worker.finished.connect(lambda run=run: (self.flush_progress(), self._on_finished(run)))
         self._run = run
+        self._throttled_progress().cancel()  # a previous run's pending step is not shown
         self._progress.value = 0
         self._status.value = "starting..."
         self._sync_buttons()
@@ -67,11 +81,42 @@ class WorkerRunner:
         run.worker.quit()
         self._status.value = "cancelling..."
 
+    def _throttled_progress(self):
+        throttled = getattr(self, "_progress_throttle", None)
+        if throttled is None:
+            from superqt.utils import qthrottled
+
+            throttled = self._progress_throttle = qthrottled(self._show_progress, timeout=PROGRESS_INTERVAL_MS,
+                                                             leading=True)
+        return throttled
+
     def _on_progress(self, run, p):
+        """A step from the worker: shown now, or with the next throttled update (only the latest is kept)."""
         if run is not self._run or run.cancelled:
             return
-        self._progress.max = max(p.total, 1)
-        self._progress.value = p.done
+        self._throttled_progress()(run, p)
+
+    def flush_progress(self):
+        """Show the latest step now if it is still pending (called before the result is handled)."""
+        throttled = getattr(self, "_progress_throttle", None)
+        if throttled is not None:
+            throttled.flush(restart_timer=False)
+
+    def _show_progress(self, run, p):
+        if run is not self._run or run.cancelled:
+            return
+        total = max(int(p.total), 1)
+        bar = self._progress.native
+        # QProgressBar.setValue repaints synchronously when its text changes (~10 ms with the canvas
+        # in the window on llvmpipe, 100-200 ms under load); with updates off it only schedules a
+        # paint, coalesced with the label's in the next event-loop turn.
+        bar.setUpdatesEnabled(False)
+        try:
+            if self._progress.max != total:  # once per run, not per step
+                self._progress.max = total
+            self._progress.value = min(int(p.done), total)
+        finally:
+            bar.setUpdatesEnabled(True)
         self._status.value = p.text
 
     def _failed(self, result) -> bool:

@@ -32,7 +32,7 @@ import numpy as np
 from magicgui.widgets import (ComboBox, Container, FloatSlider, Label, LineEdit, ProgressBar, PushButton, SpinBox,
                               Table)
 
-from ._runner import WorkerRunner
+from ._runner import ANALYSIS_MODULES, WorkerRunner, preload
 from .match import RECORDS, MatchRecord, Progress, aligned_shapes, display_offset
 from ..engine.errors import CancelledError, MumatchError
 
@@ -227,6 +227,7 @@ class AnalysisWidget(WorkerRunner, Container):
     def __init__(self, napari_viewer):
         from superqt.utils import qthrottled
 
+        preload(ANALYSIS_MODULES)  # not in the worker thread, where importing holds the GIL (see _runner)
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
@@ -346,7 +347,7 @@ class AnalysisWidget(WorkerRunner, Container):
         self._sync_buttons()
 
     def _sync_buttons(self, *_):
-        running = self._run is not None
+        running = self.running
         have = self.record is not None and len(self.record.result.names) >= 2
         self._pick_btn.enabled = not running
         self._run_btn.enabled = not running and have
@@ -358,7 +359,8 @@ class AnalysisWidget(WorkerRunner, Container):
 
     @property
     def running(self) -> bool:
-        return self._run is not None
+        """True from Run until the last analysis layer has been added."""
+        return self._run is not None or self.adding
 
     # ------------------------------------------------------------- running
 
@@ -366,7 +368,7 @@ class AnalysisWidget(WorkerRunner, Container):
         """Start the analysis in a worker thread."""
         from napari.utils.notifications import show_error
 
-        if self.record is None or self._run is not None:
+        if self.record is None or self.running:
             return
         groups = self.groups()
         pair = None
@@ -385,9 +387,9 @@ class AnalysisWidget(WorkerRunner, Container):
         analysis.record_key = run.record.key
         self.analysis = analysis
         self._anova.value = anova_text(analysis.anova)
-        self._add_layers(run.record)
         self._build_sliders()
-        self._status.value = f"analysed {len(analysis.names)} surfaces, {len(analysis.pca.stds)} modes."
+        self._status.value = "adding the analysis layers..."
+        self._add_layers(run.record)
 
     def _on_finished(self, run: _Run):
         if run is not self._run:
@@ -403,25 +405,38 @@ class AnalysisWidget(WorkerRunner, Container):
         ref = record.reference
         return layer_frame(record, self._viewer.layers[ref] if ref in self._viewer.layers else None, slot)
 
-    def _replace(self, data, meta, kind, extra=None):
-        from napari.layers import Layer
-
-        meta = {**meta, **(extra or {})}
+    def _without_old(self, item):
+        """Remove the layers ``item`` (a layer-data tuple) replaces; return it (see :meth:`_add_layers`)."""
+        name = item[1]["name"]
         diff = PREFIX + "difference"
-        same = (lambda la: la.name.startswith(diff)) if meta["name"].startswith(diff) else (lambda la: False)
-        for layer in [la for la in self._viewer.layers if la.name == meta["name"] or same(la)]:
+        for layer in [la for la in self._viewer.layers
+                      if la.name == name or (name.startswith(diff) and la.name.startswith(diff))]:
             self._viewer.layers.remove(layer)
-        return self._viewer.add_layer(Layer.create(data, meta, kind))
+        return item
 
     def _add_layers(self, record):
+        """Replace the analysis layers, one per event-loop turn (each a few tens of ms in napari)."""
         a = self.analysis
-        tag = {"metadata": {"mumatch_analysis": record.key}}  # lets other widgets skip these layers
-        self.variance_layer = self._replace(*variance_layer_data(a, self._frame(record, SLOTS["variance"])), tag)
-        self.mode_layer = self._replace(*mode_layer_data(a, self._frame(record, SLOTS["mode"])), tag)
-        self.difference_layer = None
+        tag = {"mumatch_analysis": record.key}  # lets other widgets skip these layers
+        items = [variance_layer_data(a, self._frame(record, SLOTS["variance"])),
+                 mode_layer_data(a, self._frame(record, SLOTS["mode"]))]
         if a.difference:
-            frame = self._frame(record, SLOTS["difference"])
-            self.difference_layer = self._replace(*difference_layer_data(a, frame, str(self._kind.value)), tag)
+            items.append(difference_layer_data(a, self._frame(record, SLOTS["difference"]), str(self._kind.value)))
+        items = [(data, {**meta, "metadata": tag}, kind) for data, meta, kind in items]
+        self._added_kind = str(self._kind.value)
+        self.variance_layer = self.mode_layer = self.difference_layer = None
+        self.add_layers_stepwise([lambda item=item: self._without_old(item) for item in items],
+                                 done=self._on_layers_added)
+
+    def _on_layers_added(self, layers):
+        self.variance_layer, self.mode_layer = layers[0], layers[1]
+        self.difference_layer = layers[2] if len(layers) > 2 else None
+        if any(self.mode_weights()):  # the sliders or the kind may have changed while the layers were being added
+            self._update_mode_layer()
+        if str(self._kind.value) != self._added_kind:
+            self._update_difference_layer()
+        a = self.analysis
+        self._status.value = f"analysed {len(a.names)} surfaces, {len(a.pca.stds)} modes."
 
     def _build_sliders(self):
         self._modes.clear()

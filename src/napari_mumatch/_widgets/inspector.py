@@ -9,8 +9,15 @@ at its corresponding vertex on the other surface: reference -> target through
 the correspondence's ``input_map``, target -> reference through
 :func:`inverse_map` (a preimage, or the nearest vertex that has one).
 
+Two colourings: the source's normalised x carried over by the map
+(:func:`transferred_values`), or the map's per-vertex local distortion
+(:func:`distortion_values`, from :func:`..engine.quality.local_distortion`), on the
+reference and pulled back onto the target; the distortion is computed in a thread
+worker (about 0.5 s for 20,000 vertices under load) and kept per pair.
+
 Plain functions (no Qt): :func:`inverse_map`, :func:`corresponding_vertex`,
-:func:`markers_for`, :class:`RayPicker`, :func:`pick_vertex`, :func:`transferred_values`.
+:func:`markers_for`, :class:`RayPicker`, :func:`pick_vertex`, :func:`transferred_values`,
+:func:`distortion_values`.
 
 Speed (benchmarks/napari_gui.py, 20,000-vertex pair): napari's own
 ``Surface.get_value`` along a ray took ~80 ms per surface (it projects every
@@ -29,6 +36,7 @@ from typing import Optional
 import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, Container, Label, PushButton
 
+from ._runner import INSPECTOR_MODULES, preload
 from .match import RECORDS, display_offset
 
 THROTTLE_S = 0.03  # mouse moves closer than this to the last update are skipped
@@ -172,6 +180,21 @@ def transferred_values(source_vertices, inverse) -> tuple[np.ndarray, np.ndarray
     return f, f[np.asarray(inverse)]
 
 
+def distortion_values(source, target, input_map, inverse) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """The map's local distortion on the source, the same values pulled back onto the target, and contrast limits.
+
+    ``source``, ``target``: meshes with ``vertices`` and ``faces`` (the inputs the
+    map is between). Vertices in no face (NaN) get 0; the limits are 0 and the
+    99th percentile, so that a few torn vertices do not wash out the rest.
+    """
+    from ..engine.quality import local_distortion
+
+    d = local_distortion(source.vertices, source.faces, target.vertices, target.faces, np.asarray(input_map))
+    d = np.nan_to_num(d, nan=0.0)
+    top = float(np.percentile(d, 99)) if d.size else 0.0
+    return d, d[np.asarray(inverse)], (0.0, max(top, 1e-12))
+
+
 # --------------------------------------------------------------------------- Qt widget
 
 
@@ -179,6 +202,7 @@ class InspectorWidget(Container):
     """Correspondence inspector: linked cursors on a pair matched by "Match to reference"."""
 
     def __init__(self, napari_viewer):
+        preload(INSPECTOR_MODULES)  # not in the distortion worker (see _runner)
         self._viewer = napari_viewer
         self._last = 0.0
         self._pending_ray, self._flush_armed = None, False
@@ -192,11 +216,21 @@ class InspectorWidget(Container):
         self._colour = CheckBox(value=False, text="Colour by transferred x",
                                 tooltip="Colour the reference by its normalised x coordinate and the target by the "
                                         "same function carried over by the map.")
-        self._status = Label(value="", tooltip="The vertices under the cursor.")
-        super().__init__(widgets=[self._pair, self._refresh_btn, self._show_btn, self._colour, self._status])
+        self._distortion = CheckBox(value=False, text="Colour by local distortion",
+                                    tooltip="Colour the reference by how much the map changes the distances from each "
+                                            "vertex to those up to three edges away (0: kept; 1: off by their own "
+                                            "length; colour range up to the 99th percentile), and the target by "
+                                            "the same values carried over. Bright patches are tears, flips or "
+                                            "scrambled regions.")
+        self._status = Label(value="", tooltip="The vertices under the cursor (and their local distortion).")
+        super().__init__(widgets=[self._pair, self._refresh_btn, self._show_btn, self._colour, self._distortion,
+                                  self._status])
+        self._distortions = {}  # (record key, target) -> distortion_values(...)
+        self._distortion_worker = None
         self._refresh_btn.changed.connect(self.reset_choices)
         self._show_btn.changed.connect(lambda *_: self.show_pair())
-        self._colour.changed.connect(lambda *_: self._apply_colour())
+        self._colour.changed.connect(lambda on: self._toggle(self._distortion, on))
+        self._distortion.changed.connect(lambda on: self._toggle(self._colour, on))
         napari_viewer.mouse_move_callbacks.append(self._on_mouse)
         napari_viewer.mouse_drag_callbacks.append(self._on_mouse)
         self.reset_choices()
@@ -243,16 +277,79 @@ class InspectorWidget(Container):
         self._viewer.dims.ndisplay = 3
         self._apply_colour()
 
+    def _toggle(self, other, on):
+        """A colouring was switched: the two colourings exclude each other (``other``: the one not clicked)."""
+        if on and other.value:
+            with other.changed.blocked():
+                other.value = False
+        self._apply_colour()
+
+    def _pair_key(self):
+        record, target = self.pair
+        return record.key, target
+
     def _apply_colour(self):
         if self.pair is None:
             return
         if self._colour.value:
             fs, ft = transferred_values(self.source_vertices, self.inverse)
-            for layer, f in ((self.source_layer, fs), (self.target_layer, ft)):
-                layer.vertex_values, layer.colormap, layer.contrast_limits = f, "turbo", (0.0, 1.0)
+            self._paint(fs, ft, "turbo", (0.0, 1.0))
+        elif self._distortion.value:
+            values = self._distortions.get(self._pair_key())
+            if values is None:
+                self._compute_distortion()
+                return
+            fs, ft, limits = values
+            self._paint(fs, ft, "inferno", limits)
+            self._status.value = (f"local distortion: median {np.median(fs):.3g}, 99th percentile {limits[1]:.3g} "
+                                  "(fraction of the neighbour distances)")
         else:
             for layer in (self.source_layer, self.target_layer):
                 layer.vertex_values = np.ones(len(layer.vertices))
+
+    def _paint(self, fs, ft, colormap, limits):
+        for layer, f in ((self.source_layer, fs), (self.target_layer, ft)):
+            layer.vertex_values, layer.colormap, layer.contrast_limits = f, colormap, limits
+
+    def _compute_distortion(self):
+        """Start a worker for the current pair's distortion; it colours the surfaces when it returns."""
+        from napari.qt.threading import create_worker
+
+        key = self._pair_key()
+        if self._distortion_worker is not None and self._distortion_worker.key == key:
+            return  # already running for this pair
+        record, target = self.pair
+        worker = create_worker(distortion_values, record.inputs[record.reference], record.inputs[target],
+                               self.correspondence.input_map, self.inverse, _start_thread=False)
+        worker.key = key
+        worker.returned.connect(lambda values, key=key: self._on_distortion(key, values))
+        worker.errored.connect(self._distortion_failed)
+        worker.finished.connect(lambda w=worker: self._distortion_finished(w))
+        self._distortion_worker = worker
+        self._status.value = "computing the local distortion..."
+        worker.start()
+
+    def _on_distortion(self, key, values):
+        self._distortions[key] = values
+        if self.pair is not None and self._pair_key() == key and self._distortion.value:
+            self._apply_colour()
+
+    def _distortion_failed(self, exc):
+        from napari.utils.notifications import show_error
+
+        show_error(f"local distortion: {exc}")  # a MumatchError's one-line message
+        with self._distortion.changed.blocked():
+            self._distortion.value = False
+        self._apply_colour()
+
+    def _distortion_finished(self, worker):
+        if self._distortion_worker is worker:
+            self._distortion_worker = None
+
+    @property
+    def computing(self) -> bool:
+        """True while the local distortion of a pair is being computed."""
+        return self._distortion_worker is not None
 
     def _on_mouse(self, viewer, event):
         """Answer a mouse move or click: at most one update per THROTTLE_S, the last move always answered."""
@@ -303,4 +400,8 @@ class InspectorWidget(Container):
             self.markers.visible = True
         other = corresponding_vertex(vertex, side, self.correspondence.input_map, self.inverse)
         sv, tv = (vertex, other) if side == "source" else (other, vertex)
-        self._status.value = f"reference vertex {sv} <-> target vertex {tv}"
+        text = f"reference vertex {sv} <-> target vertex {tv}"
+        values = self._distortions.get(self._pair_key()) if self._distortion.value else None
+        if values is not None:
+            text += f"; local distortion {values[0][sv]:.3g}"
+        self._status.value = text

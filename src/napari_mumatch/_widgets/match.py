@@ -30,6 +30,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
                               FloatSpinBox)
 
+from ._layers import layer_key, same_layer, unwrap
 from ._runner import GROOM_MODULES, MATCH_MODULES, WorkerRunner, preload
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
@@ -308,22 +309,6 @@ class _Run:
     reference: str = ""
 
 
-def unwrap(layer):
-    """The layer behind napari's plugin proxy (or the layer itself)."""
-    return getattr(layer, "__wrapped__", layer)
-
-
-def layer_key(layer) -> int:
-    """A stable identity for a layer: napari hands plugins a new proxy object on every access
-    (``PublicOnlyProxy``, a wrapt proxy), so ``is`` and ``id()`` of what it returns are not stable."""
-    return id(unwrap(layer))
-
-
-def same_layer(a, b) -> bool:
-    """Whether ``a`` and ``b`` are the same layer, proxied or not."""
-    return a is not None and b is not None and layer_key(a) == layer_key(b)
-
-
 class MatchWidget(WorkerRunner, Container):
     """Match to reference: correspondences of Surface layers to one of them, mean shape and variance.
 
@@ -349,8 +334,8 @@ class MatchWidget(WorkerRunner, Container):
         self._pmf = CheckBox(value=_MATCH.pmf, text="Product manifold filter",
                              tooltip="Make the map bijective and continuous (paper 3.2.3); slower.")
         self._reflection = ComboBox(value=_MATCH.reflection, choices=["auto", "never", "always"], label="Reflection",
-                                    tooltip="Match targets as mirror images: auto (decided by distortion), never, "
-                                            "always.")
+                                    tooltip="Match targets as mirror images: auto (decided by how well each hand "
+                                            "fits extrinsically), never, always.")
         self._k = SpinBox(value=_MATCH.k, min=2, max=100, label="k",
                           tooltip="Size of the initial functional map (the paper: 5 to 12).")
         self._k_max = SpinBox(value=_MATCH.k_max, min=4, max=500, label="k max",
@@ -416,6 +401,7 @@ class MatchWidget(WorkerRunner, Container):
 
         return [(layer.name, layer) for layer in self._viewer.layers
                 if isinstance(layer, Surface) and "mumatch_mean_of" not in layer.metadata
+                and "mumatch_analysis" not in layer.metadata and "mumatch_morph" not in layer.metadata
                 and not layer.name.startswith("aligned ") and not layer.name.startswith("inspect ")]
 
     def _default_targets(self, *_):

@@ -26,7 +26,7 @@ from typing import Optional
 import numpy as np
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton, SpinBox
 
-from ._runner import WorkerRunner
+from ._runner import MORPH_MODULES, WorkerRunner, preload
 from .analysis import latest_record
 from .match import RECORDS, MatchRecord, Progress
 from ..engine.errors import CancelledError, MumatchError
@@ -150,6 +150,7 @@ class MorphWidget(WorkerRunner, Container):
     """Morph between two surfaces of the latest match, shown on the viewer's time slider."""
 
     def __init__(self, napari_viewer):
+        preload(MORPH_MODULES)  # not in the worker thread, where importing holds the GIL (see _runner)
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
