@@ -246,7 +246,12 @@ def test_output_lock_is_exclusive_and_named(tmp_path):
     with batch.OutputLock(out):
         info = batch.read_lock(out)
         assert info["pid"] == os.getpid() and batch.lock_holder_alive(info) is True
-        with pytest.raises(MumatchError, match=rf"in use by another mumatch batch \(pid {os.getpid()} on "):
+        with pytest.raises(MumatchError, match=rf"in use by another mumatch run \(.*, pid {os.getpid()} on "):
+            with batch.OutputLock(out):
+                pass
+        # the refusal names the holder's command, whichever mumatch command holds the lock
+        (out / batch.LOCK).write_text(json.dumps({**info, "command": "/usr/local/bin/mumatch analyze teeth -o res"}))
+        with pytest.raises(MumatchError, match=r"in use by another mumatch run \(mumatch analyze teeth -o res, pid "):
             with batch.OutputLock(out):
                 pass
     assert not out.exists()  # nothing was written: no lock file, no empty folder
@@ -291,7 +296,8 @@ def test_resume_after_sigkill(tmp_path, client):
         second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2
         assert second.stderr.count("\n") == 1
-        assert f"in use by another mumatch batch (pid {proc.pid} on " in second.stderr
+        assert f"in use by another mumatch run (mumatch batch {folder} -o {out} " in second.stderr
+        assert f", pid {proc.pid} on " in second.stderr
         status = status_text(out)
         m = batch.read_manifest(out)
         n_done = [e["status"] for e in m["pairs"].values()].count("done")

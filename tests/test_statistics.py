@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.stats import f_oneway
@@ -169,3 +171,31 @@ def test_bad_groups_raise():
         procrustes_anova(X, np.zeros(6))
     with pytest.raises(MumatchError, match="not among"):
         mean_difference_map(X, g, "A", "C")
+
+
+def test_identical_specimens_within_groups_give_finite_F_without_warnings():
+    """Zero within-group variation: F is floored (finite, the largest of all, scale-free), p exact, no warnings."""
+    V = SPHERE.vertices
+    shapes = {"A": V, "B": _bump(V, 0, 0.1, 0.6), "C": _bump(V, 20, -0.1, 0.6)}
+    groups = np.repeat(["A", "B", "C"], 4)
+    X = np.stack([shapes[g] for g in groups])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow or division warning fails the test
+        res = procrustes_anova(X, groups, n_permutations=199, seed=0)
+        big = procrustes_anova(X * 1e5, groups, n_permutations=199, seed=0)  # e.g. raw coordinates in nm
+        pairs = pairwise_group_tests(X * 1e5, groups, n_permutations=199, seed=0)
+        same = procrustes_anova(np.stack([V] * 6), np.repeat([0, 1], 3), n_permutations=99)
+    df_b, df_w = res["df"]
+    for r in (res, big):
+        # SS_within floored at 1e-12 SS_total: F = R2 / (1e-12) * df_w / df_b
+        assert r["F"] == pytest.approx(1e12 * df_w / df_b, rel=1e-3)
+        assert np.all(np.isfinite(r["F_permuted"])) and np.all(r["F_permuted"] < r["F"])
+        assert r["R2"] == pytest.approx(1.0) and np.isfinite(r["Z"])
+        assert r["SS"][1] == pytest.approx(0.0, abs=1e-12 * r["SS"][2])
+        # only the observed partition reaches F: p is the permutation floor (a random
+        # relabelling of 12 into 4/4/4 gives the observed partition with probability 6 / 34650)
+        assert r["p_value"] == pytest.approx(1 / 200)
+    np.testing.assert_allclose(big["F_permuted"], res["F_permuted"], rtol=1e-6)
+    for r in pairs:  # two groups of 4: df_w = 6
+        assert r["F"] == pytest.approx(6e12, rel=1e-3) and r["p_value"] < 0.05
+    assert same["F"] == 0.0 and same["p_value"] == 1.0 and same["R2"] == 0.0

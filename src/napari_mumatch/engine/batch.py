@@ -438,8 +438,18 @@ class OutputLock:
         return self
 
     def _busy(self, info: dict | None) -> MumatchError:
-        who = describe_lock(info) if info else "unknown run"
-        return MumatchError(f"{self.path.parent} is in use by another mumatch batch ({who}); wait for it to end, "
+        """The refusal naming the holder's command (batch, analyze, internal, ...), pid, host and start."""
+        if info:
+            words = str(info.get("command") or "?").split()
+            exe = Path(words[0]) if words else Path()
+            if exe.name == "mumatch" or (exe.parent.name == "napari_mumatch" and exe.name in ("cli.py", "__main__.py")):
+                words[0] = "mumatch"  # the console script, or python -m napari_mumatch(.cli)
+            cmd = " ".join(words)
+            cmd = cmd if len(cmd) <= 160 else cmd[:157] + "..."
+            who = f"{cmd}, pid {info.get('pid', '?')} on {info.get('host', '?')}, started {info.get('started', '?')}"
+        else:
+            who = "holder unknown"
+        return MumatchError(f"{self.path.parent} is in use by another mumatch run ({who}); wait for it to end, "
                             "or write to another output folder.")
 
     def _flock(self, fcntl) -> dict | None:

@@ -126,6 +126,18 @@ def _between_ss(G: np.ndarray, codes: np.ndarray, k: int) -> np.ndarray:
     return np.einsum("pik,ij,pjk->p", Z, G, Z, optimize=True)
 
 
+def _within_ss(ss_total: float, ssb):
+    """``SS_total - SS_between``, floored at ``1e-12 SS_total`` (and the smallest normal float).
+
+    With identical specimens in every group the within-group sum of squares is zero
+    up to rounding (it may even come out negative); the floor keeps F finite (about
+    ``1e12 df_w / df_b``, still the largest of the permutation distribution) instead
+    of an overflow to inf, which is also not valid in ``stats.json``.
+    """
+    floor = max(1e-12 * ss_total, np.finfo(np.float64).tiny)
+    return np.maximum(ss_total - np.asarray(ssb, dtype=np.float64), floor)
+
+
 def procrustes_anova(aligned, groups, n_permutations: int = 999, seed=0) -> dict:
     """One-way Procrustes ANOVA (Goodall 1991) with a permutation test.
 
@@ -148,6 +160,8 @@ def procrustes_anova(aligned, groups, n_permutations: int = 999, seed=0) -> dict
         ``F``, ``R2``, ``p_value``, ``Z`` (standard score of the observed F in the
         permutation distribution), ``SS`` (between, within, total), ``df``
         (between, within), ``permutations`` (their number) and ``F_permuted``.
+        With identical specimens within groups, F uses the within-group SS floored
+        at ``1e-12`` times the total (finite, about ``1e12 df_w / df_b``).
     """
     Y = _as_matrix(aligned)
     n = len(Y)
@@ -159,7 +173,7 @@ def procrustes_anova(aligned, groups, n_permutations: int = 999, seed=0) -> dict
     G = Yc @ Yc.T
     ss_total = float(np.trace(G))
     ssb = _between_ss(G, _permuted_codes(codes, n_permutations, seed), k)
-    ssw = np.maximum(ss_total - ssb, 1e-300)
+    ssw = _within_ss(ss_total, ssb)
     df_b, df_w = k - 1, n - k
     F = (ssb / df_b) / (ssw / df_w)
     sd = F[1:].std()
@@ -167,7 +181,7 @@ def procrustes_anova(aligned, groups, n_permutations: int = 999, seed=0) -> dict
         "F": float(F[0]), "R2": float(ssb[0] / ss_total) if ss_total > 0 else 0.0,
         "p_value": float(np.mean(F >= F[0] * (1 - 1e-12))),
         "Z": float((F[0] - F[1:].mean()) / sd) if sd > 0 else 0.0,
-        "SS": (float(ssb[0]), float(ssw[0]), ss_total), "df": (df_b, df_w),
+        "SS": (float(ssb[0]), max(ss_total - float(ssb[0]), 0.0), ss_total), "df": (df_b, df_w),
         "permutations": int(n_permutations), "F_permuted": F[1:], "groups": list(names),
     }
 
@@ -202,7 +216,7 @@ def pairwise_group_tests(aligned, groups, n_permutations: int = 999, seed=0) -> 
         ssb = d2 * na * nb / (na + nb)  # two groups: SS_between = n_a n_b / n |mean_a - mean_b|^2
         sst = float(np.trace(G))
         df_w = na + nb - 2
-        F = ssb[0] / max(sst - ssb[0], 1e-300) * df_w if df_w > 0 else np.nan
+        F = ssb[0] / _within_ss(sst, ssb[0]) * df_w if df_w > 0 else np.nan
         out.append({
             "a": names[a], "b": names[b], "distance": float(np.sqrt(d2[0])),
             "p_value": float(np.mean(d2 >= d2[0] * (1 - 1e-12))), "F": float(F),
