@@ -185,3 +185,22 @@ def test_read_csv_reports_bad_rows(tmp_path):
     p.write_text("a,b\n1,2\n")
     with pytest.raises(MumatchError, match="header"):
         read_csv(p)
+
+
+def test_objects_of_very_different_sizes_are_matched(cfg):
+    """Spectral quantities scale with area; the matcher works at unit area (areas here 400x apart)."""
+    from napari_mumatch.engine.match import unit_area
+
+    src, tgt, truth, _ = _pair()
+    tgt = Mesh(tgt.vertices * 8.0, tgt.faces, name="big")
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    u = unit_area(pt)
+    assert np.isclose(u.area, 1.0) and np.allclose(u.evecs.T @ (u.mass[:, None] * u.evecs), np.eye(u.evecs.shape[1]),
+                                                   atol=1e-6)
+    # the spectral path alone (no rigid starts, no coupled refinement): without the unit-area
+    # scaling its ZoomOut lands far off (mean error ~0.4 measured)
+    spectral_only = cfg.replace("match", rigid_starts=False, coupled=False)
+    for c in (cfg, spectral_only):
+        corr = match(ps, pt, c)
+        assert _error(tgt, corr.input_map, truth).mean() < 0.05

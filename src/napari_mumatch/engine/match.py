@@ -59,6 +59,21 @@ class _Shape:
         return self._ops[k]
 
 
+def unit_area(p: PreparedMesh) -> PreparedMesh:
+    """The prepared mesh scaled to unit surface area, for matching.
+
+    Mass-orthonormal eigenvectors scale as 1/sqrt(area) and eigenvalues as 1/area, so the
+    spectral embeddings of two objects of different sizes (a small and a large molar,
+    areas 25x apart in TEETH) are not comparable and ZoomOut's nearest neighbours collapse
+    onto a few vertices. Geodesics are only used relative to their mean and stay as they are.
+    """
+    import dataclasses
+
+    a = p.area
+    return dataclasses.replace(p, vertices=p.vertices / np.sqrt(a), mass=p.mass / a, evecs=p.evecs * np.sqrt(a),
+                               evals=p.evals * a)
+
+
 def _check_pair(source: PreparedMesh, target: PreparedMesh, mc) -> list[str]:
     warnings = []
     if source.geodesics is None or target.geodesics is None:
@@ -279,7 +294,7 @@ def _match(source, target, config, descriptors, warn):
         (warn or (lambda m: None))(w)
     _check_memory(source, target, mc, config)
     describe = descriptors or (lambda p: p.descriptors)
-    s1, s2 = _Shape(target, describe(target)), _Shape(source, describe(source))
+    s1, s2 = _Shape(unit_area(target), describe(target)), _Shape(unit_area(source), describe(source))
     timings: dict[str, float] = {}
     cands, residuals = _candidates(s1, s2, mc, timings)
     best = {}
@@ -302,7 +317,7 @@ def _match(source, target, config, descriptors, warn):
     if bijective:
         inverse = rf.invert_pointmap(p2p, target.n_vertices)
     else:
-        inverse = rf.pointmap_12_from_fmap(C, target.evecs, source.evecs)
+        inverse = rf.pointmap_12_from_fmap(C, s1.p.evecs, s2.p.evecs)
     return Correspondence(
         source_name=source.name, target_name=target.name, p2p=np.asarray(p2p, np.int64),
         p2p_inverse=np.asarray(inverse, np.int64), fmap=C,
