@@ -429,14 +429,38 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if getattr(args, "check", False) and not getattr(args, "config", None):
         parser.error("--check needs --config FILE")
+    previous = _handle_sigterm()
     try:
         return int(args.func(args) or 0)
     except MumatchError as exc:
         print(f"mumatch: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print("mumatch: interrupted; finished outputs are kept, nothing half-written was left.", file=sys.stderr)
-        return 130
+        return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill PID``, a batch system's time limit): unwound like Ctrl-C, exit 143."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _handle_sigterm():
+    """Treat SIGTERM like Ctrl-C, so atomic writes clean up; returns the previous handler."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None  # signal handlers can only be set from the main thread (main() called from a GUI worker)
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,6 +7,7 @@ previous file (or nothing) in place.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -25,8 +26,18 @@ def check_writable(path: str | os.PathLike, force: bool = False) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise MumatchError(f"cannot create folder {path.parent}: {exc.strerror}.") from None
+        raise MumatchError(write_error(path.parent, exc, "creating folder")) from None
     return path
+
+
+def write_error(path: Path, exc: OSError, doing: str = "writing") -> str:
+    """A one-line message for an OSError raised while writing ``path``: what happened and what to do."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on device while {doing} {path}: free space or choose another folder."
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return (f"permission denied while {doing} {path} (read-only folder or file system?): "
+                "choose a folder you can write to.")
+    return f"cannot write {path}: {exc.strerror or exc}; check the folder exists and is writable."
 
 
 @contextlib.contextmanager
@@ -38,23 +49,25 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     """
     path = Path(path)
     suffix = path.suffix if suffix is None else suffix
+    tmp = None
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{suffix}", dir=path.parent)
-    except OSError as exc:
-        raise MumatchError(f"cannot write to {path.parent}: {exc.strerror}; check the folder exists and is writable.") from None
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; outputs get the usual permissions
-    try:
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; outputs get the usual permissions
         yield Path(tmp)
         os.replace(tmp, path)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise MumatchError(f"cannot write {path}: {exc.strerror}.") from None
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+        _discard(tmp)
+        raise MumatchError(write_error(path, exc)) from None
+    except BaseException:  # Ctrl-C, SIGTERM (as KeyboardInterrupt), errors of the caller: nothing half-written stays
+        _discard(tmp)
         raise
+
+
+def _discard(tmp: str | None) -> None:
+    if tmp is not None:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -105,4 +105,27 @@ class Cache:
                     np.savez(fh, __checksum__=_checksum(arrays), **arrays)
         except Exception:
             return None
+        _remove_stale_temporaries(path)
         return path
+
+
+STALE_SECONDS = 3600.0
+
+
+def _remove_stale_temporaries(path: Path, age: float = STALE_SECONDS) -> int:
+    """Delete temporaries of this entry that a killed writer left (``atomic_path``'s ``.<key>.*.part.npz``).
+
+    They are never read (entries are looked up by exact name); only those older
+    than ``age`` seconds go, so a concurrent writer's file in progress stays.
+    """
+    import time
+
+    n = 0
+    for tmp in path.parent.glob(f".{path.stem}.*.part{path.suffix}"):
+        try:
+            if time.time() - tmp.stat().st_mtime > age:
+                tmp.unlink()
+                n += 1
+        except OSError:
+            pass
+    return n

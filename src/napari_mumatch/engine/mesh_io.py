@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -51,18 +52,32 @@ def _read_vtk(path: Path):
     if not isinstance(data, pv.PolyData):
         data = data.extract_surface(algorithm=None) if hasattr(data, "extract_surface") else data
     points = np.asarray(data.points, dtype=np.float64)
-    faces = np.asarray(data.faces, dtype=np.int64)
-    polys = []
-    i = 0
-    while i < len(faces):  # VTK's flat [n, i0, ..., in-1, n, ...] cell array
-        n = int(faces[i])
-        polys.append(faces[i + 1 : i + 1 + n])
-        i += n + 1
-    if all(len(p) == 3 for p in polys):
-        tri = np.asarray(polys, dtype=np.int64).reshape(-1, 3)
-    else:
-        tri = _triangulate([list(p) for p in polys])
-    return points, tri, {}
+    return points, _vtk_triangles(data.GetPolys(), path), {}
+
+
+def _vtk_triangles(cells, path: Path) -> np.ndarray:
+    """Fan-triangulate a vtkCellArray from its offsets and connectivity, checked first.
+
+    Not ``PolyData.faces``: exporting a corrupt cell array (offsets past the
+    connectivity, from a damaged file) segfaults inside VTK (found by
+    benchmarks/fuzz_readers.py).
+    """
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    off = vtk_to_numpy(cells.GetOffsetsArray()).astype(np.int64)
+    conn = vtk_to_numpy(cells.GetConnectivityArray()).astype(np.int64)
+    if len(off) == 0:
+        return np.empty((0, 3), np.int64)
+    if off[0] != 0 or off[-1] != len(conn) or np.any(np.diff(off) < 0):
+        raise MeshError(f"{path}: the polygon list is corrupt (cell offsets do not match the connectivity); "
+                        "the file is damaged or truncated.")
+    size = np.diff(off)
+    if np.all(size == 3):
+        return conn.reshape(-1, 3)
+    n_tri = np.maximum(size - 2, 0)
+    start = np.repeat(off[:-1], n_tri)  # polygon (start, start+j, start+j+1), j = 1 .. size-2
+    j = np.arange(int(n_tri.sum())) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri) + 1
+    return conn[np.column_stack([start, start + j, start + j + 1])].reshape(-1, 3)
 
 
 def _read_meshio(path: Path):
@@ -75,6 +90,113 @@ def _read_meshio(path: Path):
     faces = np.concatenate(tris) if tris else np.empty((0, 3), np.int64)
     pdata = {k: np.asarray(v) for k, v in m.point_data.items() if np.asarray(v).ndim == 1}
     return np.asarray(m.points, dtype=np.float64)[:, :3] if m.points.ndim == 2 else m.points, faces, pdata
+
+
+_VTK_COUNTS = {b"POINTS": (1, 3), b"VERTICES": (2, 1), b"LINES": (2, 1), b"POLYGONS": (2, 1),
+               b"TRIANGLE_STRIPS": (2, 1), b"CELLS": (2, 1), b"CELL_TYPES": (1, 1), b"POINT_DATA": (1, 1),
+               b"CELL_DATA": (1, 1), b"DIMENSIONS": (3, 1)}  # keyword: (integer arguments, values per item)
+_VTK_CELLS = (b"VERTICES", b"LINES", b"POLYGONS", b"TRIANGLE_STRIPS")
+_VTP_COUNT = re.compile(rb'NumberOf(?:Points|Verts|Lines|Strips|Polys|Cells)="([^"]*)"')
+_VTP_COMPONENTS = re.compile(rb'NumberOfComponents="([^"]*)"')
+_VTP_BINARY = re.compile(rb'<DataArray[^>]*format="binary"[^>]*>\s*([A-Za-z0-9+/=]+)')
+
+
+def _check_header(path: Path, suffix: str, limit: int = 1 << 20) -> None:
+    """Refuse files whose header the reader libraries mishandle (found by benchmarks/fuzz_readers.py).
+
+    meshio loops forever on a PLY header without ``end_header`` and on an OFF
+    file without a counts line; VTK segfaults or aborts on counts larger than
+    the file can hold and on a legacy version number that does not match the body.
+    """
+    kind = suffix[1:].upper()
+
+    def bad(why: str) -> MeshError:
+        return MeshError(f"{path}: cannot read it as a {kind} file ({why}); check the file is a complete {kind} mesh.")
+
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read() if suffix == ".vtk" else fh.read(limit)
+    if suffix == ".ply" and b"end_header" not in head:
+        raise bad("no 'end_header' line in its header")
+    if suffix == ".off" and not any(ln.strip() and not ln.strip().startswith(b"#") for ln in head.splitlines()[1:]):
+        raise bad("no line with the vertex and face counts")
+    if suffix == ".vtp":
+        _check_vtp(head, size, bad)
+    if suffix == ".vtk":
+        _check_legacy_vtk(head, size, bad)
+
+
+def _check_vtp(head: bytes, size: int, bad, ratio: int = 10_000) -> None:
+    """Declared item counts and inline binary block sizes must fit in the file (at most ``ratio``:1 compression)."""
+    import binascii
+
+    items = 1
+    for m in _VTP_COUNT.finditer(head):
+        if not m.group(1).isdigit() or int(m.group(1)) > ratio * size:
+            raise bad(f"it declares {m.group(1).decode(errors='replace')!r} items, more than the file can hold")
+        items = max(items, int(m.group(1)))
+    for m in _VTP_COMPONENTS.finditer(head):  # values per item: at least 1, and they must fit too
+        if not m.group(1).isdigit() or not 1 <= int(m.group(1)) <= ratio * size // items:
+            raise bad(f"it declares {m.group(1).decode(errors='replace')!r} components per value, which cannot be")
+    word = 8 if b'header_type="UInt64"' in head else 4
+    compressed = b"compressor=" in head
+    order = ">" if b'byte_order="BigEndian"' in head else "<"
+    for m in _VTP_BINARY.finditer(head):
+        # Header words: (blocks, block size, last block size, compressed sizes...), or (bytes) uncompressed.
+        text = m.group(1)
+        try:
+            n_blocks = int(_b64_words(text, 1, word, order)[0]) if compressed else 0
+            if n_blocks > size:
+                raise bad(f"a data array declares {n_blocks} compressed blocks, more than the file can hold")
+            words = _b64_words(text, 3 + n_blocks if compressed else 1, word, order)
+        except (binascii.Error, ValueError, IndexError):
+            raise bad("a binary data array has a damaged header") from None
+        raw = int(words[0]) * int(words[1]) if compressed else int(words[0])
+        if raw > ratio * size or int(words[3:].sum(dtype=np.uint64)) > size:
+            raise bad("a data array declares more bytes than the file can hold")
+
+
+def _b64_words(text: bytes, n: int, word: int, order: str) -> np.ndarray:
+    import base64
+
+    data = base64.b64decode(text[:4 * -(-n * word // 3)])[:n * word]
+    if len(data) < n * word:
+        raise ValueError("short header")
+    return np.frombuffer(data, f"{order}u{word}")
+
+
+def _check_legacy_vtk(data: bytes, size: int, bad) -> None:
+    lines = data.split(b"\n")
+    m = re.match(rb"# vtk DataFile Version (\d+)\.(\d+)", lines[0].strip())
+    if not m or not 1 <= int(m.group(1)) <= 5:
+        raise bad("the first line is not '# vtk DataFile Version X.Y' with X from 1 to 5")
+    has_cells = has_offsets = False
+    for line in lines[1:]:
+        tok = line.split()
+        if not tok:
+            continue
+        has_offsets |= tok[0] == b"OFFSETS"
+        if tok[0] in _VTK_COUNTS:
+            n_args, per_item = _VTK_COUNTS[tok[0]]
+            args = tok[1:1 + n_args]
+            if len(args) < n_args or not all(a.isdigit() for a in args):
+                raise bad(f"bad counts on the line '{line.strip()[:60].decode(errors='replace')}'")
+            counts = [int(a) for a in args]
+            items = counts[0] * counts[1] * counts[2] if tok[0] == b"DIMENSIONS" else max(counts)
+            if items * per_item > size:  # every value takes at least one byte
+                raise bad(f"bad counts on the line '{line.strip()[:60].decode(errors='replace')}'")
+            has_cells |= tok[0] in _VTK_CELLS
+    if has_offsets and int(m.group(1)) < 5:
+        raise bad(f"a version {m.group(1).decode()} header over version-5 cell arrays (OFFSETS)")
+    if has_cells and not has_offsets and int(m.group(1)) >= 5:
+        raise bad("a version-5 file whose cell arrays have no OFFSETS")
+
+
+def _read_trimesh_ply(path: Path):
+    import trimesh
+
+    m = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64).reshape(-1, 3), {}
 
 
 def read_mesh(path: str | os.PathLike) -> Mesh:
@@ -93,6 +215,7 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
         raise MeshError(f"{path}: the file is empty.")
     suffix = path.suffix.lower()
     try:
+        _check_header(path, suffix)
         if suffix in (".vtk", ".vtp"):
             points, faces, pdata = _read_vtk(path)
         else:
@@ -102,8 +225,9 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
                 if suffix != ".ply":
                     raise
                 # meshio rejects some valid PLY files (a face list named 'vertex_index'
-                # next to normals); VTK's reader takes them, in the file's vertex order.
-                points, faces, pdata = _read_vtk(path)
+                # next to normals); trimesh's pure-numpy reader takes them, in the file's
+                # vertex order (not VTK's: it segfaults on damaged PLY bodies).
+                points, faces, pdata = _read_trimesh_ply(path)
                 if len(points) == 0:
                     raise MeshError(f"{path}: cannot read it as a PLY file (bad header or data); "
                                     "check the file is a complete PLY mesh.") from None

@@ -26,6 +26,7 @@ from .mesh_io import read_mesh
 from .resample import Provenance, resample
 
 STAGES = ("resample", "laplacian", "eigenpairs", "geodesics", "descriptors")
+MAX_COORDINATE = 1e30  # larger coordinates make areas and Laplacian entries overflow
 N_GEODESIC_SAMPLES = 256  # sources used for mu(G) when the dense matrix is not kept
 #: Peak bytes per input vertex of preparing a large mesh (the mesh itself, ACVD,
 #: closest-point trees, provenance): 1166 measured by ``python benchmarks/large_mesh.py``
@@ -155,6 +156,10 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
     """
     config = config or Config()
     mesh.validate()
+    big = float(np.abs(mesh.vertices).max())
+    if big > MAX_COORDINATE:  # squared lengths and areas would overflow float64 (found by tests/test_properties.py)
+        raise MeshError(f"{mesh.name}: coordinates up to {big:.3g} are too large to compute with; "
+                        "rescale the mesh (e.g. to micrometres or millimetres).")
     cache = _cache(config, cache)
     key = content_key({"v": mesh.vertices, "f": mesh.faces}, cache_params(config))
     hit = cache.load(key)
