@@ -344,3 +344,42 @@ def test_interrupt_inside_atomic_write_removes_the_temporary(tmp_path):
             Path(tmp).write_text("half")
             raise KeyboardInterrupt
     assert target.read_text() == "old" and not temporaries(tmp_path)
+
+
+def test_signals_wait_until_the_compiled_libraries_are_imported():
+    """A Ctrl-C during the VTK/pyacvd imports is held back and delivered after them."""
+    import os
+    import threading
+
+    from napari_mumatch.cli import preload_extensions
+
+    seen = []
+
+    class Probe:  # a stand-in module whose import sends SIGINT to this process
+        pass
+
+    def fake_import_then_signal():
+        os.kill(os.getpid(), signal.SIGINT)
+        seen.append("import finished")
+
+    import importlib
+    import sys
+
+    sys.modules["_mumatch_probe"] = Probe  # importlib.import_module returns it
+    original = importlib.import_module
+
+    def import_module(name, *a):
+        if name == "_mumatch_probe":
+            fake_import_then_signal()
+        return original(name, *a)
+
+    importlib.import_module = import_module
+    try:
+        assert threading.current_thread() is threading.main_thread()
+        with pytest.raises(KeyboardInterrupt):
+            preload_extensions(("_mumatch_probe", "_no_such_module_mumatch"))
+        # the interrupt came after the import had completed, not inside it
+        assert seen == ["import finished"]
+    finally:
+        importlib.import_module = original
+        del sys.modules["_mumatch_probe"]

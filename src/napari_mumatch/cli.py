@@ -431,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--check needs --config FILE")
     previous = _handle_sigterm()
     try:
+        if args.func not in (cmd_config, cmd_sample):
+            preload_extensions()
         return int(args.func(args) or 0)
     except MumatchError as exc:
         print(f"mumatch: error: {exc}", file=sys.stderr)
@@ -443,6 +445,36 @@ def main(argv: list[str] | None = None) -> int:
             import signal
 
             signal.signal(signal.SIGTERM, previous)
+
+
+EXTENSIONS = ("vtkmodules.vtkCommonCore", "pyvista", "pyacvd", "pymeshfix", "igl")
+
+
+def preload_extensions(modules=EXTENSIONS):
+    """Import the compiled libraries with SIGINT and SIGTERM held back.
+
+    A KeyboardInterrupt raised while VTK's extension modules initialise can crash the
+    interpreter (seen once in 24 interrupted runs). Signals that arrive meanwhile stay
+    pending and are delivered when the imports are done, as an ordinary Ctrl-C.
+    Missing optional modules are skipped.
+    """
+    import importlib
+    import signal
+    import threading
+
+    held = {signal.SIGINT, signal.SIGTERM}
+    block = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
+    if block:
+        signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except ImportError:
+                pass
+    finally:
+        if block:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
 
 
 class Terminated(KeyboardInterrupt):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 
 class _Bars:
@@ -68,7 +69,7 @@ def cmd_analyze(args):
                   f"({a['permutations']} permutations)")
     for name, msg in stats["failures"].items():
         print(f"  left out {name}: {msg}", file=sys.stderr)
-    say(args, f"  report: {args.output}/report.md")
+    say(args, f"  report: {Path(args.output) / 'report.md'}")
     return 0
 
 
