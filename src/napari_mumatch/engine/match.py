@@ -1,12 +1,14 @@
 """Matching two prepared meshes: the correspondence pipeline of paper section 3.2.
 
-:func:`match` builds a pool of starting maps: the functional map of eq. 5 from
-descriptors for the direct and the mirror hypothesis (optionally refined by the
-geodesic kernels of eqs. 6-11) and rigid alignments of both hands. Each start goes
-through ZoomOut (eqs. 12-15), its handedness is measured from the map, and the best
-map of each hand by geodesic distortion (eq. 19) is kept; :func:`_choose_hand`
-picks one, the product manifold filter (section 3.2.3) cleans it, and the map is
-lifted to the vertices of the input files.
+Both meshes are taken at unit area (:func:`unit_area`), so their spectra compare. :func:`match`
+builds a pool of starting maps: the functional map of eq. 5 from descriptors for the direct
+and the mirror hypothesis (optionally refined by the geodesic kernels of eqs. 6-11) and rigid
+alignments of both hands. Each start goes through ZoomOut (eqs. 12-15) and its handedness is
+measured from the map; the best map of each hand and the rigid start of each hand are then
+refined by the coupled (extrinsic) refinement of :mod:`.nonrigid`. The lowest geodesic
+distortion (eq. 19) wins within each hand, :func:`_choose_hand` picks the hand from extrinsic
+fits, the product manifold filter (section 3.2.3) cleans the map, and it is lifted to the
+vertices of the input files.
 
 Internally shape "1" is the target and shape "2" the source, so that the pyFM-style
 point map ``p2p_21`` produced by each step sends every source vertex to a target
@@ -256,10 +258,9 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc):
     a near-symmetric body matched left to right fits a reflection as well as the right
     map fits a rotation, hence the margin and the default to the direct map.
 
-    Measured on the candidates of the TEETH and FAUST pairs (benchmarks/correspondence.py):
-    this picks the hand of an oracle on FAUST (1 flipped pair of 45, where the direct
-    map itself is flipped, against 10 when distortion took part) and on all but three
-    TEETH pairs.
+    Designed on per-hand candidate dumps of the TEETH and FAUST benchmark pairs; measured
+    with benchmarks/correspondence.py: 1 flipped FAUST pair of 45 (10 when distortion took
+    part), one TEETH pair of 54 with the wrong hand.
     """
     if len(best) == 1:
         return next(iter(best.values()))
