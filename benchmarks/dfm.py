@@ -111,6 +111,8 @@ def main():
     ap.add_argument("--model", default=None, help="save the trained model here")
     ap.add_argument("--load", default=None, help="load this model instead of training")
     ap.add_argument("--set", nargs="*", default=[], help="DFMConfig overrides, key=value")
+    ap.add_argument("--full", action="store_true",
+                    help="also the full pipeline (engine match: ZoomOut, coupled refinement, filter) with and without DFM")
     args = ap.parse_args()
 
     import torch
@@ -167,7 +169,30 @@ def main():
             sel = [e for p, e in zip(pairs, errs) if keep(p)]
             if sel:
                 rows.append(summarise(label, sel, kind))
-    print(table(rows))
+    print(table(rows), flush=True)
+    if args.full:
+        print()
+        print(table(evaluate_full(pairs, prepared, lm, errors, mirror, model, config)))
+
+
+def evaluate_full(pairs, prepared, lm, errors, mirror, model, config):
+    """Rows of the full pipeline (``engine.match.match``) with raw and with learned descriptors."""
+    from napari_mumatch.engine.match import match
+
+    rows = []
+    for label, fn in (("full pipeline, raw HKS+WKS", None), ("full pipeline, learned (DFM)", model.transform)):
+        errs, secs = [], []
+        for a, b in pairs:
+            t0 = time.perf_counter()
+            corr = match(prepared[a], prepared[b], config, descriptors=fn)
+            secs.append(time.perf_counter() - t0)
+            errs.append(errors(a, b, corr.input_map[lm[a]]))
+        for kind, keep in (("all", lambda p: True), ("same chirality", lambda p: not mirror[p]),
+                           ("mirror", lambda p: mirror[p])):
+            sel = [e for p, e in zip(pairs, errs) if keep(p)]
+            if sel:
+                rows.append({**summarise(label, sel, kind), "match_s_median": float(np.median(secs))})
+    return rows
 
 
 if __name__ == "__main__":

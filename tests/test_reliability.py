@@ -404,3 +404,18 @@ def test_every_row_of_the_reliability_page_names_an_existing_test():
             assert f"def {name}(" in (ROOT / "tests" / current).read_text(), f"{current}::{name}"
             named += 1
     assert named >= 30
+
+
+def test_degenerate_sliver_mesh_is_refused_in_one_line():
+    """Found by the long hypothesis run: a needle triangle left the heat system singular."""
+    from napari_mumatch.engine.cache import Cache
+    from napari_mumatch.engine.errors import MumatchError
+    from napari_mumatch.engine.mesh import Mesh
+    from napari_mumatch.engine.prepare import prepare
+
+    v = np.zeros((12, 3))
+    v[0, 0], v[11, 1] = 1.0, 8.36945464e-14
+    f = np.array([[1, 1, 1], [1, 1, 1], [1, 1, 1], [11, 0, 1]])
+    with pytest.raises(MumatchError) as err:
+        prepare(Mesh(v, f, name="needle"), cache=Cache(enabled=False))
+    assert "\n" not in str(err.value)

@@ -184,13 +184,19 @@ def _factorize(a):
     """
     if _BACKEND == "cholespy":
         coo = sp.coo_matrix(a)
-        chol = cholespy.CholeskySolverD(
-            coo.shape[0],
-            coo.row.astype(np.int32),
-            coo.col.astype(np.int32),
-            coo.data.astype(np.float64),
-            cholespy.MatrixType.COO,
-        )
+        try:
+            chol = cholespy.CholeskySolverD(
+                coo.shape[0],
+                coo.row.astype(np.int32),
+                coo.col.astype(np.int32),
+                coo.data.astype(np.float64),
+                cholespy.MatrixType.COO,
+            )
+        except ValueError:  # "Matrix is not positive definite!"
+            raise MeshError(
+                "the heat-method system of this surface is not positive definite: it has degenerate (near "
+                "zero-area) triangles; clean the mesh (config resample.clean: always) or check its units."
+            ) from None
 
         def solve(b):
             b = np.ascontiguousarray(b, dtype=np.float64)
