@@ -277,6 +277,9 @@ def test_resume_after_sigkill(tmp_path, client):
     """A run frozen mid-way holds the lock (a second process is refused, --status shows it running);
     after kill -9 of its process tree the next run takes the lock over and recomputes only what is missing."""
     folder, cfg_file = make_folder(tmp_path, names="abcdef")
+    # larger meshes than the other tests: each pair must outlast a manifest rewrite (at most one per
+    # second) so that the run can be frozen after a pair is recorded and before the last one ends
+    cfg_file.write_text(CONFIG.replace("n_vertices: 300", "n_vertices: 1200"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "napari_mumatch.cli", "batch", str(folder), "-o", str(out), "--reference", "a",
            "--config", str(cfg_file), "--workers", "1", "-q"]

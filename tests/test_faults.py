@@ -347,7 +347,7 @@ def test_interrupt_inside_atomic_write_removes_the_temporary(tmp_path):
 
 
 def test_signals_wait_until_the_compiled_libraries_are_imported():
-    """A Ctrl-C during the VTK/pyacvd imports is held back and delivered after them."""
+    """A Ctrl-C during the VTK/pyacvd imports is deferred and raised after them (even with other threads)."""
     import os
     import threading
 
@@ -374,6 +374,9 @@ def test_signals_wait_until_the_compiled_libraries_are_imported():
         return original(name, *a)
 
     importlib.import_module = import_module
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)  # like BLAS or dask threads in a real run
+    other.start()
     try:
         assert threading.current_thread() is threading.main_thread()
         with pytest.raises(KeyboardInterrupt):
@@ -381,5 +384,6 @@ def test_signals_wait_until_the_compiled_libraries_are_imported():
         # the interrupt came after the import had completed, not inside it
         assert seen == ["import finished"]
     finally:
+        stop.set()
         importlib.import_module = original
         del sys.modules["_mumatch_probe"]

@@ -451,21 +451,24 @@ EXTENSIONS = ("vtkmodules.vtkCommonCore", "pyvista", "pyacvd", "pymeshfix", "igl
 
 
 def preload_extensions(modules=EXTENSIONS):
-    """Import the compiled libraries with SIGINT and SIGTERM held back.
+    """Import the compiled libraries with SIGINT and SIGTERM deferred.
 
     A KeyboardInterrupt raised while VTK's extension modules initialise can crash the
-    interpreter (seen once in 24 interrupted runs). Signals that arrive meanwhile stay
-    pending and are delivered when the imports are done, as an ordinary Ctrl-C.
-    Missing optional modules are skipped.
+    interpreter (seen once in 24 interrupted runs). While these imports run, the two
+    signals are only recorded; once they are done the first one is raised as an ordinary
+    Ctrl-C (or :class:`Terminated`). (Blocking the signals with ``pthread_sigmask`` is not
+    enough: the kernel then delivers them to another thread, such as a BLAS worker, and
+    Python still raises in the main thread.) Missing optional modules are skipped.
     """
     import importlib
     import signal
     import threading
 
-    held = {signal.SIGINT, signal.SIGTERM}
-    block = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
-    if block:
-        signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal handlers can only be replaced from the main thread
+    pending = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in held}
     try:
         for name in modules:
             try:
@@ -473,8 +476,10 @@ def preload_extensions(modules=EXTENSIONS):
             except ImportError:
                 pass
     finally:
-        if block:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if pending:
+        raise Terminated() if pending[0] == signal.SIGTERM else KeyboardInterrupt()
 
 
 class Terminated(KeyboardInterrupt):
