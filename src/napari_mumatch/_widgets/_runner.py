@@ -1,8 +1,8 @@
 """The thread-worker plumbing shared by the dock widgets.
 
 A widget that mixes in :class:`WorkerRunner` has ``_progress`` (ProgressBar), ``_status``
-(Label), ``_run`` (the current run: an object with ``stop``, ``cancelled`` and ``worker``),
-``_sync_buttons()``, ``_on_returned(run, result)`` and ``_on_finished(run)``. The worker
+(Label), ``_run`` (the current run: a :class:`Run`, subclassed with what the run works on),
+``_sync_buttons()`` and ``_on_returned(run, result)``; ``_on_finished(run)`` is shared. The worker
 runs a generator (wrapped by :func:`._worker.guarded`) that yields progress objects with
 ``done``, ``total`` and ``text``; layers are only touched in the callbacks, on the main thread.
 
@@ -24,6 +24,8 @@ with two ints and a text): no array work on the main thread.
 from __future__ import annotations
 
 import importlib
+import threading
+from dataclasses import dataclass, field
 
 from ._worker import Failed, guarded
 
@@ -53,8 +55,26 @@ def preload(modules) -> list[str]:
     return missing
 
 
+@dataclass
+class Run:
+    """One worker run of a widget; widgets subclass it with what the run works on."""
+
+    worker: object = None
+    stop: threading.Event = field(default_factory=threading.Event)
+    cancelled: bool = False
+
+
 class WorkerRunner:
     """Start, follow and cancel one worker run at a time."""
+
+    def _on_finished(self, run):
+        """The run ended (returned, failed or cancelled): say so if cancelled, re-enable the buttons."""
+        if run is not self._run:
+            return
+        if run.cancelled:
+            self._status.value = "cancelled."
+        self._run = None
+        self._sync_buttons()
 
     def _launch(self, run, generator):
         from napari.qt.threading import create_worker

@@ -32,7 +32,7 @@ import numpy as np
 from magicgui.widgets import (ComboBox, Container, FloatSlider, Label, LineEdit, ProgressBar, PushButton, SpinBox,
                               Table)
 
-from ._runner import ANALYSIS_MODULES, WorkerRunner, preload
+from ._runner import ANALYSIS_MODULES, Run, WorkerRunner, preload
 from .match import RECORDS, MatchRecord, Progress, aligned_shapes, display_offset
 from ..engine.errors import CancelledError, MumatchError
 
@@ -214,10 +214,7 @@ def anova_text(anova: Optional[dict]) -> str:
 
 
 @dataclass
-class _Run:
-    worker: object = None
-    stop: threading.Event = field(default_factory=threading.Event)
-    cancelled: bool = False
+class _Run(Run):
     record: Optional[MatchRecord] = None
 
 
@@ -390,14 +387,6 @@ class AnalysisWidget(WorkerRunner, Container):
         self._build_sliders()
         self._status.value = "adding the analysis layers..."
         self._add_layers(run.record)
-
-    def _on_finished(self, run: _Run):
-        if run is not self._run:
-            return
-        if run.cancelled:
-            self._status.value = "cancelled."
-        self._run = None
-        self._sync_buttons()
 
     # ------------------------------------------------------------- layers
 

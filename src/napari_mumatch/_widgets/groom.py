@@ -31,7 +31,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
                               SpinBox)
 
-from ._runner import GROOM_MODULES, WorkerRunner, preload
+from ._runner import GROOM_MODULES, Run, WorkerRunner, preload
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
 
@@ -221,10 +221,7 @@ def object_notices(objects) -> list[tuple[str, str]]:
 
 
 @dataclass
-class _Run:
-    worker: object = None
-    stop: threading.Event = field(default_factory=threading.Event)
-    cancelled: bool = False
+class _Run(Run):
     labels_name: str = ""
     frame: dict = field(default_factory=dict)
     n_vertices: int = 0
@@ -336,11 +333,3 @@ class GroomWidget(WorkerRunner, Container):
         self._status.value = f"adding {len(made)} surface(s)..."
         self.add_layers_stepwise(made, done=lambda layers, n=len(objects): setattr(
             self._status, "value", f"{len(layers)} surface(s) from {n} label(s)."))
-
-    def _on_finished(self, run: _Run):
-        if run is not self._run:
-            return
-        if run.cancelled:
-            self._status.value = "cancelled."
-        self._run = None
-        self._sync_buttons()

@@ -31,7 +31,7 @@ from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar,
                               FloatSpinBox)
 
 from ._layers import layer_key, same_layer, unwrap
-from ._runner import GROOM_MODULES, MATCH_MODULES, WorkerRunner, preload
+from ._runner import GROOM_MODULES, MATCH_MODULES, Run, WorkerRunner, preload
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
 
@@ -302,10 +302,7 @@ def export_results(record: MatchRecord, folder, force: bool = False) -> list[Pat
 
 
 @dataclass
-class _Run:
-    worker: object = None
-    stop: threading.Event = field(default_factory=threading.Event)
-    cancelled: bool = False
+class _Run(Run):
     reference: str = ""
 
 
@@ -535,13 +532,6 @@ class MatchWidget(WorkerRunner, Container):
         qimg = QImage(img.data, img.shape[1], img.shape[0], 4 * img.shape[1], QImage.Format.Format_RGBA8888)
         self._colorbar.native.setPixmap(QPixmap.fromImage(qimg))
 
-    def _on_finished(self, run: _Run):
-        if run is not self._run:
-            return
-        if run.cancelled:
-            self._status.value = "cancelled."
-        self._run = None
-        self._sync_buttons()
 
     # ------------------------------------------------------------- export
 

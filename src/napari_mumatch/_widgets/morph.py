@@ -20,13 +20,13 @@ Plain functions (no Qt): :func:`morph_pair` (generator), :func:`time_surface_dat
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton, SpinBox
 
-from ._runner import MORPH_MODULES, WorkerRunner, preload
+from ._runner import MORPH_MODULES, Run, WorkerRunner, preload
 from .analysis import latest_record
 from .match import RECORDS, MatchRecord, Progress
 from ..engine.errors import CancelledError, MumatchError
@@ -139,10 +139,7 @@ def imageio_available() -> bool:
 
 
 @dataclass
-class _Run:
-    worker: object = None
-    stop: threading.Event = field(default_factory=threading.Event)
-    cancelled: bool = False
+class _Run(Run):
     record: Optional[MatchRecord] = None
 
 
@@ -252,13 +249,6 @@ class MorphWidget(WorkerRunner, Container):
         self._viewer.dims.set_current_step(0, 0)
         self._status.value = f"{len(morphed.frames)} frames: move the time slider."
 
-    def _on_finished(self, run: _Run):
-        if run is not self._run:
-            return
-        if run.cancelled:
-            self._status.value = "cancelled."
-        self._run = None
-        self._sync_buttons()
 
     # ------------------------------------------------------------- GIF
 
