@@ -218,7 +218,28 @@ class _Run(Run):
     record: Optional[MatchRecord] = None
 
 
-class AnalysisWidget(WorkerRunner, Container):
+class FollowsMatches:
+    """For widgets working on "Match to reference" results: ``set_record(record)`` is called with
+    the newest results when the match widget adds its mean-shape layer, or on ``use_latest``."""
+
+    def _on_layer_inserted(self, event):
+        """The match widget adds its mean-shape layer after storing a record: pick that record up."""
+        key = getattr(event.value, "metadata", {}).get("mumatch_mean_of")
+        if key in RECORDS and not self.running:
+            self.set_record(RECORDS[key])
+
+    def use_latest(self, *_):
+        """Take the newest match results (a notification when there are none)."""
+        record = latest_record()
+        if record is None:
+            from napari.utils.notifications import show_info
+
+            show_info("no match results yet: run 'Match to reference' first.")
+            return
+        self.set_record(record)
+
+
+class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
     """Shape analysis of the latest matched collection: variance, PCA mode sliders, group test, difference map."""
 
     def __init__(self, napari_viewer):
@@ -276,22 +297,6 @@ class AnalysisWidget(WorkerRunner, Container):
         self._sync_buttons()
 
     # ------------------------------------------------------------- inputs
-
-    def _on_layer_inserted(self, event):
-        """The match widget adds its mean-shape layer after storing a record: pick that record up."""
-        key = getattr(event.value, "metadata", {}).get("mumatch_mean_of")
-        if key in RECORDS and not self.running:
-            self.set_record(RECORDS[key])
-
-    def use_latest(self, *_):
-        """Take the newest match results (a notification when there are none)."""
-        record = latest_record()
-        if record is None:
-            from napari.utils.notifications import show_info
-
-            show_info("no match results yet: run 'Match to reference' first.")
-            return
-        self.set_record(record)
 
     def set_record(self, record: MatchRecord):
         """Analyse ``record`` next: one table row per surface; surfaces already listed keep their group,

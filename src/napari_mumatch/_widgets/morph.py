@@ -27,8 +27,8 @@ import numpy as np
 from magicgui.widgets import ComboBox, Container, Label, ProgressBar, PushButton, SpinBox
 
 from ._runner import MORPH_MODULES, Run, WorkerRunner, preload
-from .analysis import latest_record
-from .match import RECORDS, MatchRecord, Progress
+from .analysis import FollowsMatches, latest_record
+from .match import MatchRecord, Progress
 from ..engine.errors import CancelledError, MumatchError
 
 # --------------------------------------------------------------------------- model (no Qt)
@@ -143,7 +143,7 @@ class _Run(Run):
     record: Optional[MatchRecord] = None
 
 
-class MorphWidget(WorkerRunner, Container):
+class MorphWidget(FollowsMatches, WorkerRunner, Container):
     """Morph between two surfaces of the latest match, shown on the viewer's time slider."""
 
     def __init__(self, napari_viewer):
@@ -183,21 +183,6 @@ class MorphWidget(WorkerRunner, Container):
 
     def _names(self, _widget=None):
         return [] if self.record is None else list(self.record.result.names)
-
-    def _on_layer_inserted(self, event):
-        key = getattr(event.value, "metadata", {}).get("mumatch_mean_of")
-        if key in RECORDS and not self.running:
-            self.set_record(RECORDS[key])
-
-    def use_latest(self, *_):
-        """Take the newest match results (a notification when there are none)."""
-        record = latest_record()
-        if record is None:
-            from napari.utils.notifications import show_info
-
-            show_info("no match results yet: run 'Match to reference' first.")
-            return
-        self.set_record(record)
 
     def set_record(self, record: MatchRecord):
         """Morph between surfaces of ``record``: source defaults to the reference, target to the last surface."""
