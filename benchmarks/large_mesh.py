@@ -22,20 +22,9 @@ from _common import ROOT, machine, table
 
 
 def sphere(level: int):
-    import numpy as np
+    from napari_mumatch.engine.samples import sphere_mesh
 
-    from napari_mumatch.engine.mesh import Mesh
-    from napari_mumatch.engine.resample import _subdivide
-
-    t = (1 + 5**0.5) / 2
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
-    for _ in range(level):
-        v, f = _subdivide(v, f)
-    return Mesh(v / np.linalg.norm(v, axis=1, keepdims=True), f, name=f"sphere{level}")
+    return sphere_mesh(level, name=f"sphere{level}")
 
 
 def run_case(case: str, level: int) -> dict:

@@ -365,8 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
         "  source_x,y,z       the source vertex's coordinates, in SOURCE's frame and units\n"
         "  target_x,y,z       the target vertex's coordinates, in TARGET's frame and units\n\n"
         "The pipeline: functional map (eq. 5) with Laplacian commutativity and orientation term (the geodesic-\n"
-        "kernel refinement of eqs. 6-11 is optional), rigid-alignment starts, ZoomOut, product manifold filter;\n"
-        "mirror images are detected (--reflection auto) from the rigid fit and the distortion of both hands.")
+        "kernel refinement of eqs. 6-11 is optional), rigid-alignment starts, ZoomOut, coupled (non-rigid ICP)\n"
+        "refinement, product manifold filter; mirror images are detected (--reflection auto) from the rigid\n"
+        "fits and the maps' similarity fits of both hands.")
     s.add_argument("source", metavar="SOURCE", help="source mesh file")
     s.add_argument("target", metavar="TARGET", help="target mesh file")
     s.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="output CSV (refused if it exists, unless --force)")
