@@ -204,3 +204,19 @@ def test_objects_of_very_different_sizes_are_matched(cfg):
     for c in (cfg, spectral_only):
         corr = match(ps, pt, c)
         assert _error(tgt, corr.input_map, truth).mean() < 0.05
+
+
+def test_threads_do_not_change_the_result(cfg, monkeypatch):
+    """The independent steps run on two threads by default; the map must be the same as on one."""
+    from napari_mumatch.engine.match import match_threads
+
+    src, tgt, _, _ = _pair(mirror=True)
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    one, two = (match(ps, pt, cfg.replace("match", threads=n)) for n in (1, 2))
+    np.testing.assert_array_equal(one.p2p, two.p2p)
+    np.testing.assert_array_equal(one.fmap, two.fmap)
+    assert one.reflection_scores == two.reflection_scores
+    assert match_threads(cfg.replace("match", threads=3).match) == 3
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # batch workers: one thread each
+    assert match_threads(cfg.match) == 1

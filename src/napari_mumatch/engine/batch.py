@@ -41,6 +41,7 @@ RUNNING = ".running"  # suffix of the marker a worker keeps beside a pair's outp
 MANIFEST_FORMAT = 1
 # Sections that do not change a correspondence (grooming runs before, the cache only stores).
 _KEY_EXCLUDED_SECTIONS = ("groom", "cache")
+_KEY_EXCLUDED_MATCH = ("threads",)
 MANIFEST_INTERVAL = 1.0  # s between manifest rewrites (each costs ~0.1-0.3 s at 10,000 pairs)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -171,7 +172,10 @@ def package_versions() -> dict[str, str]:
 def result_params(config: Config | dict) -> dict:
     """The part of the configuration a correspondence depends on (not ``groom`` nor ``cache``)."""
     c = config.to_dict() if isinstance(config, Config) else dict(config)
-    return {k: v for k, v in c.items() if k not in _KEY_EXCLUDED_SECTIONS}
+    c = {k: v for k, v in c.items() if k not in _KEY_EXCLUDED_SECTIONS}
+    if isinstance(c.get("match"), dict):  # threads change the speed, not the result
+        c["match"] = {k: v for k, v in c["match"].items() if k not in _KEY_EXCLUDED_MATCH}
+    return c
 
 
 def pair_key(source_hash: str, target_hash: str, params: dict, versions: dict, model_hash: str = "") -> str:

@@ -120,6 +120,9 @@ class MatchConfig:
     reflection_margin: float = param(0.8, "auto: the mirror-image map is chosen when (rigid-fit residual ratio "
                                      "mirror/direct) x (the maps' similarity-fit residual ratio) is below this.",
                                      (0.1, 10.0))
+    threads: int = param(0, "Threads for the independent steps of one pair (the two hands, the starts); 0 = two "
+                         "when the machine has them, unless OMP_NUM_THREADS=1 (batch workers). Results do not "
+                         "depend on it.", (0, 64))
     distortion_samples: int = param(4000, "Vertex pairs sampled to measure distortion (eq. 19).", (100, None))
     seed: int = param(0, "Random seed for sampled quantities.", (0, None))
 

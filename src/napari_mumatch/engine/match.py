@@ -17,6 +17,7 @@ vertex, which is what is exported.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -31,6 +32,7 @@ from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
 from .rigid import rigid_starts
 
+_LOCK = threading.Lock()
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
 SCREEN_K = 40  # ZoomOut size at which the starts are compared
 
@@ -103,7 +105,7 @@ def _zoomout(s1: _Shape, s2: _Shape, C, mc, timings, k_max=None):
     if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
         sub = (s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples))
     C, p2p = rf.zoomout(C, s1.p.evecs, s2.p.evecs, s2.p.mass, k_max, mc.zoomout_step, subsample=sub, return_all=True)
-    timings["zoomout"] = timings.get("zoomout", 0) + time.perf_counter() - t0
+    _Timer(timings).add("zoomout", t0)
     return C, p2p
 
 
@@ -138,76 +140,136 @@ def _intrinsic_start(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
     C = fm.fmap_least_squares(s1.desc, s2.desc, p1.evecs, p2.evecs, p1.mass, p2.mass, p1.evals, p2.evals, mc.k,
                               w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops,
                               w_dcomm=mc.w_dcomm)
-    timings["fmap"] = timings.get("fmap", 0) + time.perf_counter() - t0
+    _Timer(timings).add("fmap", t0)
     if mc.kernel_refine:
         t0 = time.perf_counter()
         j1, j2 = s1.jmats(mc.k, mc.k_max), s2.jmats(mc.k, mc.k_max)
         starts = fm.sign_flip_starts(C, mc.kernel_starts) if mc.kernel_starts else [C]
         C = min((fm.refine_fmap_kernels(c, j1, j2, return_energy=True) for c in starts), key=lambda ce: ce[1])[0]
-        timings["kernel_refine"] = timings.get("kernel_refine", 0) + time.perf_counter() - t0
+        _Timer(timings).add("kernel_refine", t0)
     return C
+
+
+def match_threads(mc) -> int:
+    """Threads for the independent steps of one pair: ``match.threads``, or when that is 0,
+    two on a machine with two or more CPUs unless ``OMP_NUM_THREADS=1`` (batch workers)."""
+    import os
+
+    if mc.threads > 0:
+        return mc.threads
+    if os.environ.get("OMP_NUM_THREADS") == "1":
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return min(2, cpus)
+
+
+def _parallel(fn, items, threads: int):
+    """``[fn(x) for x in items]``, on ``threads`` threads (numpy, scipy's k-d tree and lapjv
+    release the GIL in the heavy parts); results in input order, so output is unchanged."""
+    items = list(items)
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(threads, len(items))) as pool:
+        return list(pool.map(fn, items))
+
+
+class _Timer:
+    """Per-stage CPU seconds summed over threads (the stages can overlap in wall time)."""
+
+    def __init__(self, timings: dict):
+        self.timings = timings
+
+    def add(self, stage: str, t0: float):
+        with _LOCK:
+            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     """Every start the configuration allows, each refined by ZoomOut: (name, reflected, C, p2p, distortion)."""
+    threads = match_threads(mc)
     hands = {"never": [False], "always": [True], "auto": [False, True]}[mc.reflection]
-    starts = []
-    for reflected in hands:
-        if mc.w_orient > 0 or not reflected:  # without the orientation term eq. 5 has no handedness
-            starts.append((f"spectral-{'mirror' if reflected else 'direct'}", reflected,
-                           _intrinsic_start(s1, s2, mc, -1 if reflected else 1, timings)))
+    # the per-shape caches (orientation operators, samples) are filled before the threads start
+    if mc.w_orient > 0:
+        s1.orient_ops(mc.k), s2.orient_ops(mc.k)
+    if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
+        s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples)
+
+    def start(job):
+        if job == "rigid":
+            t0 = time.perf_counter()
+            out = rigid_starts(s1.p.vertices, s2.p.vertices)
+            _Timer(timings).add("rigid", t0)
+            return out
+        return _intrinsic_start(s1, s2, mc, -1 if job else 1, timings)
+
+    jobs = [r for r in hands if mc.w_orient > 0 or not r]  # without the orientation term eq. 5 has no handedness
+    done = _parallel(start, jobs + (["rigid"] if mc.rigid_starts else []), threads)
+    starts = [(f"spectral-{'mirror' if r else 'direct'}", r, C) for r, C in zip(jobs, done)]
     residuals, rigid_maps = {}, {}
     if mc.rigid_starts:
-        t0 = time.perf_counter()
-        for p2p0, reflected, res in rigid_starts(s1.p.vertices, s2.p.vertices):
+        for p2p0, reflected, res in done[-1]:
             residuals[reflected] = res
             if reflected in hands:
                 rigid_maps[reflected] = p2p0
                 C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
                 starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
-        timings["rigid"] = time.perf_counter() - t0
     # Every start goes up to a middle size and is scored there; only the best start of
     # each handedness is carried on to k_max (ZoomOut's cost grows with k).
     k_mid = min(mc.k_max, max(mc.k + 1, SCREEN_K))
-    screened = {}
-    for name, _, C0 in starts:
+
+    def screen(item):
+        name, _, C0 = item
         C, p2p = _zoomout(s1, s2, C0, mc, timings, k_mid)
         reflected = map_reverses_orientation(p2p, s1.p.vertices, s1.p.faces, s2.p.vertices, s2.p.faces)
-        d = _distortion(p2p, s1.p, s2.p, mc)
-        if reflected not in screened or d < screened[reflected][4]:
-            screened[reflected] = (name, reflected, C, p2p, d)
+        return name, reflected, C, p2p, _distortion(p2p, s1.p, s2.p, mc)
+
+    screened = {}
+    for cand in _parallel(screen, starts, threads):
+        if cand[1] not in screened or cand[4] < screened[cand[1]][4]:
+            screened[cand[1]] = cand
     if any(h in screened for h in hands):
         screened = {h: c for h, c in screened.items() if h in hands}
-    out = []
-    for name, reflected, C, p2p, d in screened.values():
+
+    def finish(cand):
+        name, reflected, C, p2p, d = cand
         if k_mid < mc.k_max:
             C, p2p = _zoomout(s1, s2, C, mc, timings)
             d = _distortion(p2p, s1.p, s2.p, mc)
-        out.append((name, reflected, C, p2p, d))
+        return name, reflected, C, p2p, d
+
+    out = _parallel(finish, screened.values(), threads)
     if mc.coupled:
-        out += _coupled_candidates(s1, s2, out, rigid_maps, mc, timings)
+        out += _coupled_candidates(s1, s2, out, rigid_maps, mc, timings, threads)
     return out, residuals
 
 
-def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, timings: dict):
+def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, timings: dict, threads: int = 1):
     """The coupled refinement (engine/nonrigid.py) of each hand's best map and of the rigid
     start of each hand, which also competes as it is: on shapes whose intrinsic geometry
     differs (teeth of different families) ZoomOut can lose a good rigid alignment."""
-    t0 = time.perf_counter()
     p1, p2 = s1.p, s2.p
     ev1, ev2 = p1.evecs[:, : mc.k_max], p2.evecs[:, : mc.k_max]
     seeds = [(name, reflected, p2p, False) for name, reflected, _, p2p, _ in refined]
     seeds += [(f"rigid-{'mirror' if r else 'direct'}-icp", r, p2p, True) for r, p2p in rigid_maps.items()]
-    out = []
-    for name, reflected, p2p, keep_seed in seeds:
+
+    def refine_seed(seed):
+        t0 = time.perf_counter()
+        name, reflected, p2p, keep_seed = seed
         maps = [(name + "+coupled", coupled_refine(p2p, p1.vertices, p2.vertices, ev1, ev2, p1.mass, p2.mass, reflected,
                                                     spectral_weight=mc.coupled_spectral_weight, k=mc.k))]
         if keep_seed:
             maps.append((name, p2p))
-        for label, q in maps:
-            out.append((label, reflected, rf.fmap_from_pointmap(q, ev1, ev2, p2.mass), q, _distortion(q, p1, p2, mc)))
-    timings["coupled"] = time.perf_counter() - t0
-    return out
+        out = [(label, reflected, rf.fmap_from_pointmap(q, ev1, ev2, p2.mass), q, _distortion(q, p1, p2, mc))
+               for label, q in maps]
+        _Timer(timings).add("coupled", t0)
+        return out
+
+    return [c for group in _parallel(refine_seed, seeds, threads) for c in group]
 
 
 def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = None, descriptors=None,

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from .errors import MumatchError
@@ -87,6 +86,8 @@ def assign(score, maximize=True):
         order = np.argsort(cols)
         rows, cols = rows[order], cols[order]
     else:
+        from scipy.optimize import linear_sum_assignment  # imported here: 0.3 s, rarely needed
+
         rows, cols = linear_sum_assignment(score, maximize=maximize)
     best = score.argmax(axis=0) if maximize else score.argmin(axis=0)
     p2p = best.copy()
