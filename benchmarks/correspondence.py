@@ -20,6 +20,7 @@ import tempfile
 import time
 
 import numpy as np
+import yaml
 from scipy.spatial import cKDTree
 
 from _common import machine, need_shared, table
@@ -220,23 +221,26 @@ def main():
     ap.add_argument("--max-pairs", type=int, default=0)
     ap.add_argument("--methods", default="ours,pyfm,icp")
     ap.add_argument("--variants", action="store_true", help="also the ablation rows of our pipeline")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a configuration value of every 'ours' row (YAML value), e.g. match.w_dcomm=1")
     ap.add_argument("--only", default="", help="|-separated variant labels to keep (e.g. 'ours (full),ours, no PMF')")
     args = ap.parse_args()
     if not (args.teeth or args.faust):
         args.teeth = args.faust = True
     cfg = Config()
+    for item in args.set:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        cfg = cfg.replace(section, **{name: yaml.safe_load(value)})
     cfgs = {"ours (full)": cfg}
     if args.variants:
-        cfgs["ours, no PMF"] = cfg.replace("match", pmf=False)
+        cfgs["ours, with the filter (--pmf)"] = cfg.replace("match", pmf=True)
+        cfgs["ours, no descriptor commutativity (w_dcomm 0)"] = cfg.replace("match", w_dcomm=0.0)
         cfgs["ours, no coupled refinement"] = cfg.replace("match", coupled=False)
         cfgs["ours, coupled as pure non-rigid ICP"] = cfg.replace("match", coupled_spectral_weight=0.0)
         cfgs["ours, paper's k=8 + kernel refinement (eqs. 6-11)"] = cfg.replace("match", k=8, kernel_refine=True)
         cfgs["ours, no rigid starts"] = cfg.replace("match", rigid_starts=False)
         cfgs["ours, reflection never"] = cfg.replace("match", reflection="never")
-        cfgs["ours, k=30 no kernel"] = cfg.replace("match", k=30, kernel_refine=False)
-        cfgs["ours, k=30 no kernel dcomm"] = cfg.replace("match", k=30, kernel_refine=False, w_dcomm=1.0, w_lap=0.1)
-        cfgs["ours, k=30 no kernel dcomm no rigid"] = cfg.replace("match", k=30, kernel_refine=False, w_dcomm=1.0,
-                                                                  w_lap=0.1, rigid_starts=False)
     if args.only:
         keep = set(args.only.split("|"))
         cfgs = {k: v for k, v in cfgs.items() if k in keep}

@@ -127,7 +127,7 @@ def test_filtered_map_is_a_bijection(cfg):
     src, tgt, _, _ = _pair()
     cache = Cache(enabled=False)
     ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
-    corr = match(ps, pt, cfg)
+    corr = match(ps, pt, cfg.replace("match", pmf=True))
     assert corr.bijective
     np.testing.assert_array_equal(np.sort(corr.p2p), np.arange(pt.n_vertices))
     np.testing.assert_array_equal(corr.p2p[corr.p2p_inverse], np.arange(pt.n_vertices))

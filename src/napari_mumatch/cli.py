@@ -156,8 +156,8 @@ def cmd_match(args):
     from .engine.workflows import match_files
 
     cfg = _config(args)
-    if args.no_pmf:
-        cfg = cfg.replace("match", pmf=False)
+    if args.pmf or args.no_pmf:
+        cfg = cfg.replace("match", pmf=bool(args.pmf))
     if args.reflection:
         cfg = cfg.replace("match", reflection=args.reflection)
     descriptors = None
@@ -366,13 +366,18 @@ def build_parser() -> argparse.ArgumentParser:
         "  target_x,y,z       the target vertex's coordinates, in TARGET's frame and units\n\n"
         "The pipeline: functional map (eq. 5) with Laplacian commutativity and orientation term (the geodesic-\n"
         "kernel refinement of eqs. 6-11 is optional), rigid-alignment starts, ZoomOut, coupled (non-rigid ICP)\n"
-        "refinement, product manifold filter; mirror images are detected (--reflection auto) from the rigid\n"
+        "refinement, optionally the product manifold filter (--pmf); mirror images are detected (--reflection auto) from the rigid\n"
         "fits and the maps' similarity fits of both hands.")
     s.add_argument("source", metavar="SOURCE", help="source mesh file")
     s.add_argument("target", metavar="TARGET", help="target mesh file")
     s.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="output CSV (refused if it exists, unless --force)")
     s.add_argument("--vertices", type=int, metavar="N", help="resample both meshes to N vertices (default 2000)")
-    s.add_argument("--no-pmf", action="store_true", help="skip the product manifold filter (faster, not bijective)")
+    pmf = s.add_mutually_exclusive_group()
+    pmf.add_argument("--pmf", action="store_true",
+                     help="apply the product manifold filter: a bijective map (~0.5 s more; less accurate on TEETH "
+                          "and FAUST, so off by default)")
+    pmf.add_argument("--no-pmf", action="store_true", help="skip the product manifold filter (the default; overrides "
+                                                          "match.pmf: true in --config)")
     s.add_argument("--reflection", choices=["auto", "never", "always"], help="mirror-image handling (default auto)")
     s.add_argument("--dfm", metavar="MODEL.pt", help="a deep functional maps model from 'mumatch train'")
     common(s)

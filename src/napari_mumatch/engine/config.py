@@ -94,7 +94,9 @@ class MatchConfig:
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))
     w_lap: float = param(0.01, "Weight of Laplacian commutativity in eq. 5.", (0.0, None))
     w_orient: float = param(1.0, "Weight of the orientation term (Ren et al. 2018) in eq. 5; 0 = off.", (0.0, None))
-    w_dcomm: float = param(0.0, "Weight of descriptor commutativity (Nogneng & Ovsjanikov 2017) in eq. 5; 0 = off.",
+    w_dcomm: float = param(1.0, "Weight of descriptor commutativity (Nogneng & Ovsjanikov 2017) in eq. 5 (not in "
+                           "the paper; as in pyFM's recommended pipeline); 0 = off. 1 lowers the FAUST mean error "
+                           "from 5.4 to 4.4 (docs/benchmarks.md).",
                            (0.0, None))
     kernel_refine: bool = param(False, "Refine the functional map with the geodesic kernels of eqs. 6-11 (the paper's "
                                 "step; off by default: with k=8 it flips symmetric bodies, see docs/benchmarks.md).")
@@ -109,7 +111,9 @@ class MatchConfig:
                                            "coordinates (0 = pure non-rigid ICP).", (0.0, None))
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))
-    pmf: bool = param(True, "Product manifold filter (section 3.2.3): a bijective, continuous map.")
+    pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
+                      "with the coupled refinement it lowers accuracy (TEETH mean 6.5 -> 7.1, FAUST 4.1 -> 4.5, "
+                      "docs/benchmarks.md) and costs ~0.5 s per pair; turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
                              (0.01, 2.0))

@@ -212,7 +212,10 @@ def farthest_point_sampling(geodesics, n, start=0):
 
 
 def _kernel(dist, sigma):
-    return np.exp(np.square(dist, dtype=np.float64) * (-0.5 / sigma**2))
+    # float32: the assignment (lapjv) works in single precision anyway, and the
+    # (N1, n) x (n, N2) product of the filter is twice as fast
+    d = np.asarray(dist, dtype=np.float32)
+    return np.exp(d * d * np.float32(-0.5 / sigma**2))
 
 
 def pmf_sigmas(n_iter=5, start=0.5, stop=0.3):

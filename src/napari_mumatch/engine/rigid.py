@@ -55,7 +55,9 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: in
     -------
     list of (p2p_21, reflected, residual)
         ``p2p_21[i]`` is the vertex of shape 1 nearest to vertex ``i`` of shape 2 after
-        alignment; ``reflected`` says whether the alignment is a reflection.
+        alignment; ``reflected`` says whether the alignment is a reflection; ``residual``
+        is the symmetric RMS closest-point distance (both ways) at unit RMS radius. On the
+        TEETH and FAUST candidate dumps it decides the hand better than the one-sided one.
     """
     a, b = _normalise(np.asarray(v1, float)), _normalise(np.asarray(v2, float))
     ua = np.linalg.svd(a, full_matrices=False)[2].T
@@ -75,8 +77,11 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: in
         for T, t, reflect, _ in same[:keep_per_hand]:
             # polish at full resolution: the same alignments as ICP on all vertices throughout
             T, t = _icp(tree, a, b, T, t, iterations)
-            d, j = tree.query(b @ T.T + t)
-            out.append((j.astype(np.int64), reflect, float(np.sqrt((d**2).mean()))))
+            moved = b @ T.T + t
+            d, j = tree.query(moved)
+            back, _ = cKDTree(moved).query(a)
+            # symmetric: a one-sided residual lets one shape sit inside a larger one
+            out.append((j.astype(np.int64), reflect, float(np.sqrt(((d**2).mean() + (back**2).mean()) / 2))))
     return out
 
 
