@@ -1,6 +1,7 @@
-"""Speed of one pair, side by side in one run: our warm pair (both prepared; with and without
-the filter), our cold command (`mumatch match` in a fresh interpreter, nothing cached), and
-pyFM's per-pair time (its README pipeline, preprocessing included).
+"""Speed of one pair, side by side in one run: our warm pair (both prepared; defaults, with the
+filter, and on one thread), our cold command (`mumatch match` in a fresh interpreter, nothing
+cached; defaults and with --pmf), and pyFM's per-pair time (its README pipeline, preprocessing
+included).
 
     python benchmarks/speed.py [--pairs 8] [--vertices 2000] [--no-pyfm]
 
@@ -28,11 +29,11 @@ from napari_mumatch.engine.mesh_io import read_mesh
 from napari_mumatch.engine.prepare import prepare
 
 
-def cold_command(a, b, vertices, tmp):
+def cold_command(a, b, vertices, tmp, *extra):
     out = Path(tmp) / "m.csv"
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "napari_mumatch.cli", "match", str(a), str(b), "-o", str(out), "--force",
-                    "--no-cache", "-q", "--vertices", str(vertices)], check=True)
+                    "--no-cache", "-q", "--vertices", str(vertices), *extra], check=True)
     return time.perf_counter() - t0
 
 
@@ -45,21 +46,23 @@ def main():
     pairs, paths, _ = teeth_pairs()
     pairs = pairs[: args.pairs]
     cfg = Config().replace("resample", n_vertices=args.vertices)
-    nopmf = cfg.replace("match", pmf=False)
-    rows = {k: [] for k in ("warm", "warm, no filter", "cold command", "pyFM")}
+    variants = {"warm (defaults)": cfg, "warm, with the filter (--pmf)": cfg.replace("match", pmf=True),
+                "warm, one thread (as in batch workers)": cfg.replace("match", threads=1)}
+    rows = {k: [] for k in (*variants, "cold command (defaults)", "cold command --pmf", "pyFM")}
     stages = []
     with tempfile.TemporaryDirectory() as tmp:
         cache = Cache(Path(tmp) / "cache")
         for a, b, _ in pairs:
             pa = prepare(read_mesh(paths[a]), cfg, cache=cache)
             pb = prepare(read_mesh(paths[b]), cfg, cache=cache)
-            for label, c in (("warm", cfg), ("warm, no filter", nopmf)):
+            for label, c in variants.items():
                 t0 = time.perf_counter()
                 corr = match(pa, pb, c)
                 rows[label].append(time.perf_counter() - t0)
-                if label == "warm":
+                if label.startswith("warm, with the filter"):
                     stages.append(corr.timings)
-            rows["cold command"].append(cold_command(paths[a], paths[b], args.vertices, tmp))
+            rows["cold command (defaults)"].append(cold_command(paths[a], paths[b], args.vertices, tmp))
+            rows["cold command --pmf"].append(cold_command(paths[a], paths[b], args.vertices, tmp, "--pmf"))
             if not args.no_pyfm:
                 p2p, info = run_pyfm(paths[a], paths[b], None)
                 rows["pyFM"].append(info["prep_s"] + info["match_s"])
@@ -70,6 +73,7 @@ def main():
             "max_s": float(np.max(v))} for k, v in rows.items() if v]
     print(table(out), "\n")
     keys = sorted({k for s in stages for k in s})
+    print("Stages of the warm pair with the filter, CPU seconds summed over threads:")
     print(table([{"stage (warm pair)": k, "median_s": float(np.median([s.get(k, 0.0) for s in stages]))} for k in keys]))
 
 

@@ -58,8 +58,14 @@ class Correspondence:
     reflection_scores: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
 
+    @property
+    def seconds(self) -> float:
+        """Wall time of the match (the stage times in ``timings`` are CPU seconds summed
+        over threads; results saved before the ``wall`` entry existed give their sum)."""
+        return float(self.timings.get("wall", sum(self.timings.values())))
+
     def summary(self) -> str:
-        total = sum(self.timings.values())
+        total = self.seconds
         refl = "mirror image (reflected)" if self.reflected else "no reflection"
         return (f"{self.source_name} -> {self.target_name}: {len(self.input_map)} vertices matched in {total:.2f} s, "
                 f"{refl}, distortion {self.distortion:.4f}")

@@ -7,8 +7,9 @@ alignments of both hands. Each start goes through ZoomOut (eqs. 12-15) and its h
 measured from the map; the best map of each hand and the rigid start of each hand are then
 refined by the coupled (extrinsic) refinement of :mod:`.nonrigid`. The lowest geodesic
 distortion (eq. 19) wins within each hand, :func:`_choose_hand` picks the hand from extrinsic
-fits, the product manifold filter (section 3.2.3) cleans the map, and it is lifted to the
-vertices of the input files.
+fits, the product manifold filter (section 3.2.3, off by default) optionally makes the map
+bijective, and it is lifted to the vertices of the input files. Independent steps run on
+two threads (:func:`match_threads`); the result does not depend on it.
 
 Internally shape "1" is the target and shape "2" the source, so that the pyFM-style
 point map ``p2p_21`` produced by each step sends every source vertex to a target
@@ -105,7 +106,7 @@ def _zoomout(s1: _Shape, s2: _Shape, C, mc, timings, k_max=None):
     if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
         sub = (s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples))
     C, p2p = rf.zoomout(C, s1.p.evecs, s2.p.evecs, s2.p.mass, k_max, mc.zoomout_step, subsample=sub, return_all=True)
-    _Timer(timings).add("zoomout", t0)
+    _add_time(timings, "zoomout", t0)
     return C, p2p
 
 
@@ -140,13 +141,13 @@ def _intrinsic_start(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
     C = fm.fmap_least_squares(s1.desc, s2.desc, p1.evecs, p2.evecs, p1.mass, p2.mass, p1.evals, p2.evals, mc.k,
                               w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops,
                               w_dcomm=mc.w_dcomm)
-    _Timer(timings).add("fmap", t0)
+    _add_time(timings, "fmap", t0)
     if mc.kernel_refine:
         t0 = time.perf_counter()
         j1, j2 = s1.jmats(mc.k, mc.k_max), s2.jmats(mc.k, mc.k_max)
         starts = fm.sign_flip_starts(C, mc.kernel_starts) if mc.kernel_starts else [C]
         C = min((fm.refine_fmap_kernels(c, j1, j2, return_energy=True) for c in starts), key=lambda ce: ce[1])[0]
-        _Timer(timings).add("kernel_refine", t0)
+        _add_time(timings, "kernel_refine", t0)
     return C
 
 
@@ -178,15 +179,11 @@ def _parallel(fn, items, threads: int):
         return list(pool.map(fn, items))
 
 
-class _Timer:
-    """Per-stage CPU seconds summed over threads (the stages can overlap in wall time)."""
-
-    def __init__(self, timings: dict):
-        self.timings = timings
-
-    def add(self, stage: str, t0: float):
-        with _LOCK:
-            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
+def _add_time(timings: dict, stage: str, t0: float):
+    """Add the seconds since ``t0`` to a stage; stages on several threads add up CPU time,
+    which can exceed the wall time (``timings["wall"]``)."""
+    with _LOCK:
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
@@ -203,7 +200,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         if job == "rigid":
             t0 = time.perf_counter()
             out = rigid_starts(s1.p.vertices, s2.p.vertices)
-            _Timer(timings).add("rigid", t0)
+            _add_time(timings, "rigid", t0)
             return out
         return _intrinsic_start(s1, s2, mc, -1 if job else 1, timings)
 
@@ -266,7 +263,7 @@ def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, t
             maps.append((name, p2p))
         out = [(label, reflected, rf.fmap_from_pointmap(q, ev1, ev2, p2.mass), q, _distortion(q, p1, p2, mc))
                for label, q in maps]
-        _Timer(timings).add("coupled", t0)
+        _add_time(timings, "coupled", t0)
         return out
 
     return [c for group in _parallel(refine_seed, seeds, threads) for c in group]
@@ -359,6 +356,7 @@ def _match(source, target, config, descriptors, warn):
     describe = descriptors or (lambda p: p.descriptors)
     s1, s2 = _Shape(unit_area(target), describe(target)), _Shape(unit_area(source), describe(source))
     timings: dict[str, float] = {}
+    wall = time.perf_counter()
     cands, residuals = _candidates(s1, s2, mc, timings)
     best = {}
     for c in cands:
@@ -381,6 +379,7 @@ def _match(source, target, config, descriptors, warn):
         inverse = rf.invert_pointmap(p2p, target.n_vertices)
     else:
         inverse = rf.pointmap_12_from_fmap(C, s1.p.evecs, s2.p.evecs)
+    timings["wall"] = time.perf_counter() - wall
     return Correspondence(
         source_name=source.name, target_name=target.name, p2p=np.asarray(p2p, np.int64),
         p2p_inverse=np.asarray(inverse, np.int64), fmap=C,

@@ -106,7 +106,7 @@ def store_pair(ms: MatchSet, s, t, corr: Correspondence, key: str, how: str):
     """Write a pair into OUT/pairs in the batch format and record it in the manifest."""
     name = bt.pair_name(s, t)
     entry = {"source": s, "target": t, "status": "done", "key": key, "csv": f"pairs/{name}.csv",
-             "npz": f"pairs/{name}.npz", "time": round(sum(corr.timings.values()), 4),
+             "npz": f"pairs/{name}.npz", "time": round(corr.seconds, 4),
              "distortion": float(corr.distortion), "reflected": bool(corr.reflected), "message": how}
     write_corr_csv(ms.out / entry["csv"], corr.input_map, ms.inputs[s].vertices, ms.inputs[t].vertices)
     # stamped as mumatch batch stamps its pairs (the key and the CSV's hash: a resumed run recognises it)
