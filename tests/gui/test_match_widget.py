@@ -379,3 +379,59 @@ def test_legend_has_units_and_a_colorbar(viewer_widget, meshes, qtbot):
     assert bar.shape == (4, 50, 4)
     np.testing.assert_array_equal(bar[0, 0, :3], np.round(255 * layer.colormap.map([0.0])[0, :3]))
     assert bar[0, -1, :3].sum() > bar[0, 0, :3].sum() + 300  # magma: dark to bright
+
+
+def test_batch_path_equals_thread_path_and_resumes(meshes, config, tmp_path):
+    """With a results folder the run goes through engine.batch: the same maps, kept on disk,
+    and a second run recomputes nothing."""
+    import json
+
+    from napari_mumatch._widgets.match_batch import match_surfaces_batch
+    from napari_mumatch.engine import batch
+
+    _, plain = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
+    items, record = run_to_end(match_surfaces_batch(meshes[0], meshes[1:], config, tmp_path / "run"))
+    assert [p.stage for p in items].count("preparing") == 3
+    assert record.targets == plain.targets and record.reference == plain.reference
+    for name in record.targets:
+        np.testing.assert_array_equal(record.result.correspondences[name].input_map,
+                                      plain.result.correspondences[name].input_map)
+        assert record.result.correspondences[name].target_name == name
+    np.testing.assert_allclose(record.result.std, plain.result.std)
+    manifest = json.loads((tmp_path / "run" / "results" / "manifest.json").read_text())
+    assert sorted(manifest["pairs"]) == ["egg0__egg1", "egg0__egg2"]
+    assert all(e["status"] == "done" for e in manifest["pairs"].values())
+    stamp = {p: (tmp_path / "run" / "results" / e["csv"]).stat().st_mtime_ns for p, e in manifest["pairs"].items()}
+    items, again = run_to_end(match_surfaces_batch(meshes[0], meshes[1:], config, tmp_path / "run"))
+    assert [p.stage for p in items] == ["matching"]  # nothing prepared or matched again
+    assert {p: (tmp_path / "run" / "results" / e["csv"]).stat().st_mtime_ns
+            for p, e in manifest["pairs"].items()} == stamp
+    np.testing.assert_allclose(again.result.std, record.result.std)
+    assert set(batch.load_results(tmp_path / "run" / "results")) == {"egg0__egg1", "egg0__egg2"}
+
+
+def test_batch_path_refuses_colliding_names(config, tmp_path):
+    from napari_mumatch._widgets.match_batch import match_surfaces_batch
+
+    a, b = ellipsoid_mesh(AXES[0], 2, name="bud 1"), ellipsoid_mesh(AXES[1], 2, name="bud/1")
+    with pytest.raises(MumatchError, match="file name"):
+        run_to_end(match_surfaces_batch(a, [b], config, tmp_path))
+
+
+def test_widget_with_results_folder_runs_the_batch_engine(viewer_widget, meshes, qtbot, tmp_path):
+    import json
+
+    viewer, widget = viewer_widget
+    add_eggs(viewer, meshes)
+    assert widget.results_folder is None  # empty by default: results in memory
+    run_widget(widget, qtbot)
+    in_memory = widget.record
+    widget._results.value = str(tmp_path / "widget-run")
+    assert widget.results_folder == tmp_path / "widget-run"
+    run_widget(widget, qtbot)
+    manifest = json.loads((tmp_path / "widget-run" / "results" / "manifest.json").read_text())
+    assert {e["status"] for e in manifest["pairs"].values()} == {"done"} and len(manifest["pairs"]) == 2
+    for name in ("egg1", "egg2"):
+        np.testing.assert_array_equal(widget.record.result.correspondences[name].input_map,
+                                      in_memory.result.correspondences[name].input_map)
+    assert "mean shape (std, pixel)" in viewer.layers

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-from magicgui.widgets import (CheckBox, ComboBox, Container, Label, ProgressBar, PushButton, Select, SpinBox,
-                              FloatSpinBox)
+from magicgui.widgets import (CheckBox, ComboBox, Container, FileEdit, FloatSpinBox, Label, ProgressBar, PushButton,
+                              Select, SpinBox)
 
 from ._layers import layer_key, same_layer, unwrap
 from ._runner import GROOM_MODULES, MATCH_MODULES, Run, WorkerRunner, preload
@@ -329,7 +329,8 @@ class MatchWidget(WorkerRunner, Container):
         self._n = SpinBox(value=_RESAMPLE.n_vertices, min=100, max=100000, step=100, label="Vertices N",
                           tooltip="Every surface is resampled to N near-uniform vertices before matching.")
         self._pmf = CheckBox(value=_MATCH.pmf, text="Product manifold filter",
-                             tooltip="Make the map bijective and continuous (paper 3.2.3); slower.")
+                             tooltip="Make the map bijective (paper 3.2.3). Off by default: slower, and less "
+                                     "accurate on the TEETH and FAUST benchmarks.")
         self._reflection = ComboBox(value=_MATCH.reflection, choices=["auto", "never", "always"], label="Reflection",
                                     tooltip="Match targets as mirror images: auto (decided by how well each hand "
                                             "fits extrinsically), never, always.")
@@ -341,7 +342,12 @@ class MatchWidget(WorkerRunner, Container):
                                       tooltip="Weight of the orientation term (0 = off).")
         self._rigid = CheckBox(value=_MATCH.rigid_starts, text="Rigid starts",
                                tooltip="Also start from rigid alignments; the lowest-distortion start wins.")
-        self._advanced = Container(widgets=[self._k, self._k_max, self._w_orient, self._rigid], label="Advanced",
+        self._results = FileEdit(mode="d", value=None, label="Results folder",
+                                 tooltip="Optional. Run through the batch engine (as `mumatch batch`), keeping each "
+                                         "pair's CSV and NPZ and a manifest in this folder: running again with the "
+                                         "same surfaces and settings recomputes nothing. Empty: results in memory.")
+        self._advanced = Container(widgets=[self._k, self._k_max, self._w_orient, self._rigid, self._results],
+                                   label="Advanced",
                                    tooltip="More matching parameters (see `mumatch config --dump`).")
         self._show_aligned = CheckBox(value=False, text="Show aligned individuals",
                                       tooltip="Also add every Procrustes-aligned surface as a hidden layer.")
@@ -452,6 +458,12 @@ class MatchWidget(WorkerRunner, Container):
         """True from the click until the last result layer has been added."""
         return self._run is not None or self.adding
 
+    @property
+    def results_folder(self) -> Optional[Path]:
+        """The "Results folder" option, or None when it is empty (results kept in memory only)."""
+        text = str(self._results.line_edit.value).strip()
+        return Path(text).expanduser() if text else None
+
     def settings(self) -> MatchSettings:
         return MatchSettings(n_vertices=int(self._n.value), pmf=bool(self._pmf.value),
                              reflection=str(self._reflection.value), k=int(self._k.value),
@@ -477,7 +489,13 @@ class MatchWidget(WorkerRunner, Container):
             show_error(str(exc))
             return
         run = _Run(reference=ref.name)
-        gen = match_surfaces(reference, meshes, config, run.stop)
+        folder = self.results_folder
+        if folder is None:
+            gen = match_surfaces(reference, meshes, config, run.stop)
+        else:
+            from .match_batch import match_surfaces_batch
+
+            gen = match_surfaces_batch(reference, meshes, config, folder, run.stop)
         self._launch(run, match_layer_data(gen, layer_frame(ref), bool(self._show_aligned.value)))
 
     def _on_returned(self, run: _Run, result):
