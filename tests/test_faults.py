@@ -387,3 +387,37 @@ def test_signals_wait_until_the_compiled_libraries_are_imported():
         stop.set()
         importlib.import_module = original
         del sys.modules["_mumatch_probe"]
+
+
+def test_ctrl_c_on_a_two_worker_batch_prints_one_line(tmp_path):
+    """Ctrl-C goes to the whole process group, dask's worker processes included: they ignore it
+    (the main process stops the run and closes the cluster), so no worker traceback is printed."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for i in range(8):
+        write_mesh(folder / f"e{i}.ply", ellipsoid_mesh((1.0 + 0.05 * i, 0.8, 0.6), 3))
+    out = tmp_path / "out"
+    args = ["batch", str(folder), "-o", str(out), "--reference", "e0", "--workers", "2",
+            "--config", str(tmp_path / "cfg.yaml")]
+    (tmp_path / "cfg.yaml").write_text(f"resample:\n  n_vertices: {N}\n")
+    proc = subprocess.Popen([sys.executable, "-c", WRAPPER, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=_env(), start_new_session=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + 120
+        while not list((out / "pairs").glob("*.csv")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)  # the cluster is up and working once the first pair is written
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not ln.lstrip().startswith("pairs:")]
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the interrupt landed")
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    assert lines and lines[-1].startswith("mumatch: interrupted"), err[-2000:]

@@ -629,6 +629,9 @@ def make_client(workers: int = 2, scheduler: str | None = None):
                                dashboard_address=":0", silence_logs=logging.ERROR)
     client = Client(cluster)
     client._mumatch_owns_cluster = True  # close the cluster with the client
+    from .dask_plugins import IgnoreInterrupts
+
+    client.register_plugin(IgnoreInterrupts())  # Ctrl-C is the main process's to handle
     return client
 
 
