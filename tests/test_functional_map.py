@@ -208,3 +208,40 @@ def test_refine_kernels_recovers_isometry(pair):
     c0 = truth + 0.15 * np.random.default_rng(0).normal(size=(k, k))
     C = fm.refine_fmap_kernels(c0, j1, j2)
     assert np.linalg.norm(C - truth) < 0.2 * np.linalg.norm(c0 - truth)
+
+
+def test_commutativity_terms_minimise_the_explicit_energy():
+    """Eq. 5 with operator-commutativity terms: the solution is the minimiser of the energy
+    written out term by term (a dense least-squares problem in vec(C))."""
+    rng = np.random.default_rng(3)
+    k, d, n_ops = 5, 12, 4
+    a, b = rng.normal(size=(k, d)), rng.normal(size=(k, d))
+    pen = rng.random((k, k))
+    ops1, ops2 = rng.normal(size=(n_ops, k, k)), rng.normal(size=(n_ops, k, k))
+    scale, weight = 0.7, 0.4
+    C = fm._solve_full(a, b, scale, pen, [(weight, ops1, ops2)])
+    # rows of the stacked linear system: sqrt(w) * (residual entries), one per equation
+    norm = np.sum(ops1**2)
+
+    def residual(c):
+        c = c.reshape(k, k)
+        parts = [np.sqrt(scale) * (c @ a - b), np.sqrt(pen) * c]
+        parts += [np.sqrt(weight / norm) * (c @ x - y @ c) for x, y in zip(ops1, ops2)]
+        return np.concatenate([p.ravel() for p in parts])
+
+    lin = np.column_stack([residual(e) - residual(np.zeros(k * k)) for e in np.eye(k * k)])
+    best = np.linalg.lstsq(lin, -residual(np.zeros(k * k)), rcond=None)[0].reshape(k, k)
+    np.testing.assert_allclose(C, best, atol=1e-10)
+
+
+def test_precomputed_multiplication_operators_give_the_same_map(pair):
+    (ev1, ph1, m1), (ev2, ph2, m2) = pair["s1"], pair["s2"]
+    d1, d2 = pair["d1"], pair["d2"]
+    args = (d1, d2, ph1, ph2, m1, m2, ev1, ev2, 8)
+    C = fm.fmap_least_squares(*args, w_dcomm=1.0)
+    ops = tuple(fm.multiplication_operators(fm.normalize_descriptors(d, m), ph, m, 8)
+                for d, ph, m in ((d1, ph1, m1), (d2, ph2, m2)))
+    np.testing.assert_allclose(fm.fmap_least_squares(*args, w_dcomm=1.0, dcomm_ops=ops), C)
+    noisy = fm.fmap_least_squares(d1 + 0.05 * np.random.default_rng(0).normal(size=d1.shape), *args[1:])
+    regular = fm.fmap_least_squares(d1 + 0.05 * np.random.default_rng(0).normal(size=d1.shape), *args[1:], w_dcomm=1.0)
+    assert not np.allclose(noisy, regular)  # the term does something

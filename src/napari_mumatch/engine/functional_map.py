@@ -135,6 +135,7 @@ def fmap_least_squares(
     orient_ops=None,
     w_dcomm=0.0,
     normalize=True,
+    dcomm_ops=None,
 ):
     """Functional map from descriptors (paper eq. 5), optionally orientation-aware.
 
@@ -165,9 +166,12 @@ def fmap_least_squares(
     w_dcomm : float
         Weight of descriptor commutativity ``sum_f ||C D1_f - D2_f C||^2`` with the
         multiplication operators of :func:`multiplication_operators` (pyFM's
-        ``w_dcomm``; not in the paper, 0 by default).
+        ``w_dcomm``; not in the paper).
     normalize : bool
         Normalise descriptors to unit ``L2(M)`` norm first.
+    dcomm_ops : tuple of two (d', k, k) arrays, optional
+        Precomputed :func:`multiplication_operators` of the two shapes (of the
+        descriptors as passed, normalised when ``normalize``); computed when omitted.
 
     Returns
     -------
@@ -191,8 +195,10 @@ def fmap_least_squares(
     if w_orient > 0:
         terms.append((w_orient, orient_ops[0], orient_sign * np.asarray(orient_ops[1])))
     if w_dcomm > 0:
-        terms.append((w_dcomm, multiplication_operators(desc1, evecs1, mass1, k),
-                      multiplication_operators(desc2, evecs2, mass2, k)))
+        if dcomm_ops is None:
+            dcomm_ops = (multiplication_operators(desc1, evecs1, mass1, k),
+                         multiplication_operators(desc2, evecs2, mass2, k))
+        terms.append((w_dcomm, *dcomm_ops))
     return _solve_full(a, b, scale, pen, terms)
 
 
@@ -217,7 +223,10 @@ def _solve_full(a, b, scale, pen, terms):
         # instead of the k^6 of forming L^T L (0.25 s -> 0.02 s at k = 30).
         pp = sum(o1 @ o1.T for o1 in ops1)
         qq = sum(o2.T @ o2 for o2 in ops2)
-        cross = sum(np.kron(o2, o1) for o1, o2 in zip(ops1, ops2))
+        # sum_j kron(Y_j, X_j) as one product of the flattened operators (BLAS), reordered
+        o1s, o2s = np.asarray(ops1), np.asarray(ops2)
+        cross = (o2s.reshape(len(o2s), -1).T @ o1s.reshape(len(o1s), -1)).reshape(k, k, k, k)
+        cross = cross.transpose(0, 2, 1, 3).reshape(k * k, k * k)
         hess += (weight / max(norm, 1e-300)) * (np.kron(eye, pp) + np.kron(qq, eye) - cross - cross.T)
     rhs = scale * (b @ a.T).ravel()
     return np.linalg.solve(hess, rhs).reshape(k, k)

@@ -56,6 +56,13 @@ class _Shape:
             self._samples[n] = rf.farthest_point_sampling(self.p.geodesics, n)
         return self._samples[n]
 
+    def dcomm_ops(self, k: int):
+        """Multiplication operators of the (normalised) descriptors, as eq. 5 would compute them."""
+        if ("dcomm", k) not in self._ops:
+            d = fm.normalize_descriptors(self.desc, self.p.mass)
+            self._ops[("dcomm", k)] = fm.multiplication_operators(d, self.p.evecs, self.p.mass, k)
+        return self._ops[("dcomm", k)]
+
     def orient_ops(self, k: int):
         if k not in self._ops:
             d = fm.normalize_descriptors(self.desc, self.p.mass)
@@ -138,9 +145,10 @@ def _intrinsic_start(s1: _Shape, s2: _Shape, mc, sign: int, timings: dict):
     p1, p2 = s1.p, s2.p
     t0 = time.perf_counter()
     ops = (s1.orient_ops(mc.k), s2.orient_ops(mc.k)) if mc.w_orient > 0 else None
+    dcomm = (s1.dcomm_ops(mc.k), s2.dcomm_ops(mc.k)) if mc.w_dcomm > 0 else None
     C = fm.fmap_least_squares(s1.desc, s2.desc, p1.evecs, p2.evecs, p1.mass, p2.mass, p1.evals, p2.evals, mc.k,
                               w_desc=mc.w_desc, w_lap=mc.w_lap, w_orient=mc.w_orient, orient_sign=sign, orient_ops=ops,
-                              w_dcomm=mc.w_dcomm)
+                              w_dcomm=mc.w_dcomm, dcomm_ops=dcomm)
     _add_time(timings, "fmap", t0)
     if mc.kernel_refine:
         t0 = time.perf_counter()
@@ -193,23 +201,27 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     # the per-shape caches (orientation operators, samples) are filled before the threads start
     if mc.w_orient > 0:
         s1.orient_ops(mc.k), s2.orient_ops(mc.k)
+    if mc.w_dcomm > 0:
+        s1.dcomm_ops(mc.k), s2.dcomm_ops(mc.k)
     if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
         s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples)
 
     def start(job):
-        if job == "rigid":
+        kind, hand = job
+        if kind == "rigid":  # both hands' residuals are needed for the hand decision
             t0 = time.perf_counter()
-            out = rigid_starts(s1.p.vertices, s2.p.vertices)
+            out = rigid_starts(s1.p.vertices, s2.p.vertices, hands=(hand,))
             _add_time(timings, "rigid", t0)
             return out
-        return _intrinsic_start(s1, s2, mc, -1 if job else 1, timings)
+        return _intrinsic_start(s1, s2, mc, -1 if hand else 1, timings)
 
-    jobs = [r for r in hands if mc.w_orient > 0 or not r]  # without the orientation term eq. 5 has no handedness
-    done = _parallel(start, jobs + (["rigid"] if mc.rigid_starts else []), threads)
-    starts = [(f"spectral-{'mirror' if r else 'direct'}", r, C) for r, C in zip(jobs, done)]
+    jobs = [("spectral", r) for r in hands if mc.w_orient > 0 or not r]  # without it eq. 5 has no handedness
+    rigid_jobs = [("rigid", False), ("rigid", True)] if mc.rigid_starts else []
+    done = _parallel(start, rigid_jobs + jobs, threads)  # the longer rigid jobs first
+    starts = [(f"spectral-{'mirror' if r else 'direct'}", r, C) for (_, r), C in zip(jobs, done[len(rigid_jobs):])]
     residuals, rigid_maps = {}, {}
     if mc.rigid_starts:
-        for p2p0, reflected, res in done[-1]:
+        for p2p0, reflected, res in [s for hand_starts in done[: len(rigid_jobs)] for s in hand_starts]:
             residuals[reflected] = res
             if reflected in hands:
                 rigid_maps[reflected] = p2p0

@@ -78,10 +78,14 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
             y = x1[p2p]
             moved = _similarity(x2, y, reflect)
             deformed = moved + b @ (b.T @ (m2[:, None] * (y - moved)))
-            _, cand = tree.query(deformed, k=n_candidates)
-            cost = np.sum((x1[cand] - deformed[:, None]) ** 2, axis=2)
+            dist, cand = tree.query(deformed, k=n_candidates)
+            cost = dist**2
             if spectral_weight > 0:
                 emb1 = ph1 @ (ph2.T @ (m2[:, None] * ph1[p2p])).T  # functional map of the current map
-                cost += spectral_weight**2 * np.sum((emb1[cand] - ph2[:, None]) ** 2, axis=2)
+                # |e1 - e2|^2 without the per-row constant |e2|^2 (the argmin is the same), in
+                # float32: the (N, n_candidates, k) gather is this step's main cost
+                e1 = emb1.astype(np.float32)
+                dot = np.einsum("ick,ik->ic", e1[cand], ph2.astype(np.float32))
+                cost += spectral_weight**2 * (np.einsum("ik,ik->i", e1, e1)[cand] - 2 * dot)
             p2p = cand[np.arange(len(cand)), np.argmin(cost, axis=1)]
     return p2p

@@ -31,6 +31,9 @@ def _nearest(data, query, chunk=2048):
     """
     if data.shape[1] <= 16:
         return cKDTree(data).query(query, k=1, workers=-1)[1]
+    # float32: twice as fast, and single precision resolves embeddings of unit-area shapes
+    # (the nearest neighbour only changes between near-equidistant vertices)
+    data, query = np.asarray(data, np.float32), np.asarray(query, np.float32)
     sq = np.einsum("ij,ij->i", data, data)
     out = np.empty(len(query), dtype=np.int64)
     for s in range(0, len(query), chunk):

@@ -35,7 +35,7 @@ def _procrustes(x, y, reflect: bool):
     return (u @ np.diag(d) @ vt).T
 
 
-def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: int = 500):
+def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: int = 500, hands=(False, True)):
     """Point maps ``p2p_21`` from rigid alignments of shape 2 onto shape 1.
 
     Parameters
@@ -50,6 +50,8 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: in
         Vertices of shape 2 (an even stride through them) that drive ICP; the final
         map and residual use all of them. 500 of 2000 gives the same alignments on
         TEETH at a quarter of the cost.
+    hands : sequence of bool
+        The handedness to try: False (rotations), True (reflections), or both.
 
     Returns
     -------
@@ -68,11 +70,15 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: in
     for signs in itertools.product([1.0, -1.0], repeat=3):
         R = ua @ np.diag(signs) @ ub.T  # maps b's principal frame onto a's
         reflect = bool(np.linalg.det(R) < 0)
+        if reflect not in hands:
+            continue
         T, t = _icp(tree, a, b[sub], R, np.zeros(3), iterations)
         d, _ = tree.query(b @ T.T + t)
         results.append((T, t, reflect, float(np.sqrt((d**2).mean()))))
     out = []
     for hand in (False, True):
+        if hand not in hands:
+            continue
         same = sorted((r for r in results if r[2] == hand), key=lambda r: r[3])
         for T, t, reflect, _ in same[:keep_per_hand]:
             # polish at full resolution: the same alignments as ICP on all vertices throughout
