@@ -97,19 +97,23 @@ def match_surfaces_batch(reference, targets: list, config: Config, folder, stop:
     out = folder / "results"
     meshes = [reference] + [t for t in targets if t.name != reference.name]
     gen = batch.iter_batch(mesh_dir, out, ("csv", pairs_csv), config, client=None, should_stop=stop.is_set)
+    layer_of = {stem: name for name, stem in stems.items()}
     prepared_count = 0
     try:
         while True:
             ev = next(gen)
             if ev.kind == "prepared":
-                yield Progress("preparing", prepared_count, len(meshes), ev.name)
+                yield Progress("preparing", prepared_count, len(meshes), layer_of.get(ev.name, ev.name))
                 prepared_count += 1
             elif ev.kind in ("done", "failed"):
-                yield Progress("matching", ev.done, ev.total, ev.entry.get("target", ev.name))
+                target = ev.entry.get("target", "")
+                yield Progress("matching", ev.done, ev.total, layer_of.get(target, target))
     except StopIteration as end:
         result = end.value
     except CancelledError as exc:
         raise CancelledError(f"{exc} Finished pairs are kept in {out}.") from None
+    finally:
+        gen.close()  # when this generator is closed early: the batch releases its lock and saves
     manifest = result.manifest
     run_config = batch.with_cache_folder(config, out)
     cache = Cache(run_config.cache.folder, enabled=True)
