@@ -175,7 +175,7 @@ def match_threads(mc) -> int:
     return min(2, cpus)
 
 
-def _parallel(fn, items, threads: int):
+def parallel_map(fn, items, threads: int):
     """``[fn(x) for x in items]``, on ``threads`` threads (numpy, scipy's k-d tree and lapjv
     release the GIL in the heavy parts); results in input order, so output is unchanged."""
     items = list(items)
@@ -217,7 +217,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
 
     jobs = [("spectral", r) for r in hands if mc.w_orient > 0 or not r]  # without it eq. 5 has no handedness
     rigid_jobs = [("rigid", False), ("rigid", True)] if mc.rigid_starts else []
-    done = _parallel(start, rigid_jobs + jobs, threads)  # the longer rigid jobs first
+    done = parallel_map(start, rigid_jobs + jobs, threads)  # the longer rigid jobs first
     starts = [(f"spectral-{'mirror' if r else 'direct'}", r, C) for (_, r), C in zip(jobs, done[len(rigid_jobs):])]
     residuals, rigid_maps = {}, {}
     if mc.rigid_starts:
@@ -238,7 +238,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         return name, reflected, C, p2p, _distortion(p2p, s1.p, s2.p, mc)
 
     screened = {}
-    for cand in _parallel(screen, starts, threads):
+    for cand in parallel_map(screen, starts, threads):
         if cand[1] not in screened or cand[4] < screened[cand[1]][4]:
             screened[cand[1]] = cand
     if any(h in screened for h in hands):
@@ -251,7 +251,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
             d = _distortion(p2p, s1.p, s2.p, mc)
         return name, reflected, C, p2p, d
 
-    out = _parallel(finish, screened.values(), threads)
+    out = parallel_map(finish, screened.values(), threads)
     if mc.coupled:
         out += _coupled_candidates(s1, s2, out, rigid_maps, mc, timings, threads)
     return out, residuals
@@ -278,7 +278,7 @@ def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, t
         _add_time(timings, "coupled", t0)
         return out
 
-    return [c for group in _parallel(refine_seed, seeds, threads) for c in group]
+    return [c for group in parallel_map(refine_seed, seeds, threads) for c in group]
 
 
 def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = None, descriptors=None,

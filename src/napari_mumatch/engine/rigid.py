@@ -47,9 +47,10 @@ def rigid_starts(v1, v2, iterations: int = 30, keep_per_hand: int = 1, n_icp: in
     keep_per_hand : int
         How many of the best starts to keep for each handedness.
     n_icp : int
-        Vertices of shape 2 (an even stride through them) that drive ICP; the final
-        map and residual use all of them. 500 of 2000 gives the same alignments on
-        TEETH at a quarter of the cost.
+        Vertices of shape 2 (an even stride through them) that drive ICP from the 8
+        starts; the best start of each hand is then polished by ICP on all vertices, and
+        the map and residual use all of them (a quarter of the cost of full ICP from
+        every start at N = 2000; the TEETH benchmark is not worse).
     hands : sequence of bool
         The handedness to try: False (rotations), True (reflections), or both.
 

@@ -99,7 +99,7 @@ def match_files(source, target, output, config: Config | None = None, force: boo
     """
     from .cache import Cache
     from .correspondence import write_csv
-    from .match import _parallel, match, match_threads
+    from .match import parallel_map, match, match_threads
     from .mesh_io import read_mesh
     from .prepare import prepare
 
@@ -110,7 +110,7 @@ def match_files(source, target, output, config: Config | None = None, force: boo
     cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
     src_mesh, tgt_mesh = read_mesh(source), read_mesh(target)
     # the two preparations are independent: on two threads when match.threads allows
-    ps, pt = _parallel(lambda m: prepare(m, config, cache=cache, warn=warn), (src_mesh, tgt_mesh),
+    ps, pt = parallel_map(lambda m: prepare(m, config, cache=cache, warn=warn), (src_mesh, tgt_mesh),
                        match_threads(config.match))
     corr = match(ps, pt, config, descriptors=descriptors, warn=warn)
     write_csv(output, corr.input_map, src_mesh.vertices, tgt_mesh.vertices)
