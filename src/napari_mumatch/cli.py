@@ -366,8 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
         "  target_x,y,z       the target vertex's coordinates, in TARGET's frame and units\n\n"
         "The pipeline: functional map (eq. 5) with Laplacian and descriptor commutativity and the orientation\n"
         "term (the geodesic-kernel refinement of eqs. 6-11 is optional), rigid-alignment starts, ZoomOut,\n"
-        "coupled (non-rigid ICP) refinement, optionally the product manifold filter (--pmf); mirror images are detected\n"
-        "(--reflection auto) from the rigid fits and the maps' similarity fits of both hands.")
+        "coupled (non-rigid ICP) refinement, optionally the product manifold filter (--pmf); mirror\n"
+        "images are detected (--reflection auto) from the rigid fits and the maps' similarity fits of both hands.")
     s.add_argument("source", metavar="SOURCE", help="source mesh file")
     s.add_argument("target", metavar="TARGET", help="target mesh file")
     s.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="output CSV (refused if it exists, unless --force)")
