@@ -114,3 +114,19 @@ def test_map_distortion(iso):
     # Scale invariant: a copy twice as big is still an isometry up to scale.
     assert rf.map_distortion(perm, g1, 2 * g2) == pytest.approx(0, abs=1e-12)
     assert rf.map_distortion(perm, g1, g2, seed=1) == rf.map_distortion(perm, g1, g2, seed=1)
+
+
+def test_assignment_with_rounded_costs_is_within_its_bound():
+    """Rounded costs give a bijection whose total score is within N * resolution * range of the optimum."""
+    rng = np.random.default_rng(5)
+    n = 300
+    x, y = rng.random((n, 2)), rng.random((n, 2))
+    score = np.exp(-((x[:, None] - y[None]) ** 2).sum(-1) / 0.05)  # smooth, many near-ties, like the filter's
+    exact = rf.assign(score)
+    rounded = rf.assign(score, resolution=1e-3)
+    assert sorted(rounded) == list(range(n))  # a bijection
+    total = lambda p: score[p, np.arange(n)].sum()  # noqa: E731
+    span = score.max() - score.min()
+    assert total(exact) >= total(rounded) >= total(exact) - n * 1e-3 * span
+    coarse = rf.assign(score, resolution=0.05)
+    assert total(coarse) < total(exact)  # rounding this coarse does lose something: the bound matters

@@ -382,7 +382,8 @@ def _match(source, target, config, descriptors, warn):
         t0 = time.perf_counter()
         sig = rf.pmf_sigmas(mc.pmf_iterations, max(0.5, mc.pmf_sigma), mc.pmf_sigma)
         p2p = rf.product_manifold_filter(p2p, target.geodesics, source.geodesics, target.mean_geodesic,
-                                         source.mean_geodesic, sig, n_samples=mc.pmf_samples or None)
+                                         source.mean_geodesic, sig, n_samples=mc.pmf_samples or None,
+                                         resolution=mc.pmf_resolution)
         timings["pmf"] = time.perf_counter() - t0
         dist = rf.map_distortion(p2p, target.geodesics, source.geodesics, n_samples=mc.distortion_samples,
                                  seed=mc.seed, scale1=target.mean_geodesic, scale2=source.mean_geodesic)

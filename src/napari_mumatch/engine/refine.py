@@ -66,7 +66,7 @@ def pointmap_12_from_fmap(C, evecs1, evecs2):
     return _nearest(evecs2[:, :k2], evecs1[:, :k1] @ C.T)
 
 
-def assign(score, maximize=True):
+def assign(score, maximize=True, resolution: float = 0.0):
     """Bijective point map from a dense ``(N1, N2)`` score by linear assignment.
 
     Parameters
@@ -74,6 +74,12 @@ def assign(score, maximize=True):
     score : (N1, N2) array; ``score[j, i]`` rates matching vertex ``j`` of shape 1
         with vertex ``i`` of shape 2.
     maximize : bool
+    resolution : float
+        When > 0 (square scores), the costs are rounded to multiples of this fraction of
+        their range before the assignment: the total score is then within
+        ``N * resolution * range`` of the optimum. Jonker-Volgenant runs markedly faster
+        on such costs (measured on the filter's 2000 x 2000 scores: 1e-4 -> 0.27 s instead
+        of 0.44 s, total score 1.4e-7 below the optimum, 99 % of the pairs unchanged).
 
     Returns
     -------
@@ -84,7 +90,12 @@ def assign(score, maximize=True):
         # lapjv (Jonker-Volgenant) gives the same optimum ~2.5x faster than scipy at N = 2000
         import lapjv
 
-        sol = lapjv.lapjv(-score if maximize else score)[0]
+        cost = -score if maximize else score
+        if resolution > 0:
+            low, span = float(cost.min()), float(cost.max() - cost.min())
+            # integers below 2^24 are exact in float32, lapjv's precision
+            cost = np.round((cost - low) / (max(span, 1e-300) * resolution)).astype(np.float32)
+        sol = lapjv.lapjv(cost)[0]
         rows, cols = np.arange(score.shape[0]), np.asarray(sol)
         order = np.argsort(cols)
         rows, cols = rows[order], cols[order]
@@ -227,7 +238,7 @@ def pmf_sigmas(n_iter=5, start=0.5, stop=0.3):
 
 
 def product_manifold_filter(
-    p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None
+    p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None, resolution=0.0
 ):
     """Product manifold filter (eq. 16): kernel density in the product space + assignment.
 
@@ -251,6 +262,8 @@ def product_manifold_filter(
         ``None`` uses all of them.
     samples : (n,) int array, optional
         Vertices of shape 2 to use instead of farthest-point sampling.
+    resolution : float
+        Rounding of the assignment's costs (see :func:`assign`); 0 = exact.
 
     Returns
     -------
@@ -262,7 +275,7 @@ def product_manifold_filter(
     for s in sigmas:
         k1 = _kernel(geodesics1[:, p2p[samples]], s * mu1)  # (N1, n)
         k2 = _kernel(geodesics2[:, samples], s * mu2)  # (N2, n)
-        p2p = assign(k1 @ k2.T, maximize=True)
+        p2p = assign(k1 @ k2.T, maximize=True, resolution=resolution)
     return p2p
 
 
