@@ -374,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vertices", type=int, metavar="N", help="resample both meshes to N vertices (default 2000)")
     pmf = s.add_mutually_exclusive_group()
     pmf.add_argument("--pmf", action="store_true",
-                     help="apply the product manifold filter: a bijective map (~0.5 s more; less accurate on TEETH "
+                     help="apply the product manifold filter: a bijective map (~0.3 s more; less accurate on TEETH "
                           "and FAUST, so off by default)")
     pmf.add_argument("--no-pmf", action="store_true", help="skip the product manifold filter (the default; overrides "
                                                           "match.pmf: true in --config)")
