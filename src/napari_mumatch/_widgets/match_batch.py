@@ -88,7 +88,6 @@ def match_surfaces_batch(reference, targets: list, config: Config, folder, stop:
     from ..engine import batch
     from ..engine.cache import Cache
     from ..engine.collection import analyse
-    from ..engine.mesh_io import read_mesh
     from ..engine.prepare import prepare
 
     stop = stop if stop is not None else threading.Event()
@@ -118,9 +117,10 @@ def match_surfaces_batch(reference, targets: list, config: Config, folder, stop:
     run_config = batch.with_cache_folder(config, out)
     cache = Cache(run_config.cache.folder, enabled=True)
 
-    def load(name):  # the batch prepared these (cached): the same PreparedMesh, under the layer's name
-        p = prepare(read_mesh(mesh_dir / f"{stems[name]}.ply"), run_config, cache)
-        return dataclasses.replace(p, name=name)
+    by_name = {m.name: m for m in meshes}
+
+    def load(name):  # the batch prepared these: a cache hit (the key is the mesh content), under the layer's name
+        return prepare(by_name[name], run_config, cache)
 
     stored = batch.load_results(out, manifest)
     try:

@@ -56,19 +56,25 @@ class _Shape:
             self._samples[n] = rf.farthest_point_sampling(self.p.geodesics, n)
         return self._samples[n]
 
+    def normalized(self):
+        """The descriptors at unit L2(M) norm, as eq. 5 normalises them (computed once)."""
+        if "normalized" not in self._ops:
+            self._ops["normalized"] = fm.normalize_descriptors(self.desc, self.p.mass)
+        return self._ops["normalized"]
+
     def dcomm_ops(self, k: int):
-        """Multiplication operators of the (normalised) descriptors, as eq. 5 would compute them."""
+        """Multiplication operators of the normalised descriptors, as eq. 5 would compute them."""
         if ("dcomm", k) not in self._ops:
-            d = fm.normalize_descriptors(self.desc, self.p.mass)
-            self._ops[("dcomm", k)] = fm.multiplication_operators(d, self.p.evecs, self.p.mass, k)
+            self._ops[("dcomm", k)] = fm.multiplication_operators(self.normalized(), self.p.evecs, self.p.mass, k)
         return self._ops[("dcomm", k)]
 
     def orient_ops(self, k: int):
-        if k not in self._ops:
-            d = fm.normalize_descriptors(self.desc, self.p.mass)
+        if ("orient", k) not in self._ops:
+            d = self.normalized()
             d = d[:, np.linspace(0, d.shape[1] - 1, min(N_ORIENT_OPS, d.shape[1])).astype(int)]
-            self._ops[k] = fm.orientation_operators(d, self.p.vertices, self.p.faces, self.p.evecs, self.p.mass, k)
-        return self._ops[k]
+            self._ops[("orient", k)] = fm.orientation_operators(d, self.p.vertices, self.p.faces, self.p.evecs,
+                                                                self.p.mass, k)
+        return self._ops[("orient", k)]
 
 
 def unit_area(p: PreparedMesh) -> PreparedMesh:

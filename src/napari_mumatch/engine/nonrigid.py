@@ -70,6 +70,7 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
     ph1, ph2 = evecs1[:, :k] * np.sqrt(a1), evecs2[:, :k] * np.sqrt(a2)
     basis = evecs2[:, : max(deform_sizes)] * np.sqrt(a2)
     m2 = np.asarray(mass2) / a2
+    ph2_32 = ph2.astype(np.float32)  # see the joint cost below
     tree = cKDTree(x1)
     n_candidates = min(n_candidates, len(x1))
     for size in deform_sizes:
@@ -85,7 +86,7 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
                 # |e1 - e2|^2 without the per-row constant |e2|^2 (the argmin is the same), in
                 # float32: the (N, n_candidates, k) gather is this step's main cost
                 e1 = emb1.astype(np.float32)
-                dot = np.einsum("ick,ik->ic", e1[cand], ph2.astype(np.float32))
+                dot = np.einsum("ick,ik->ic", e1[cand], ph2_32)
                 cost += spectral_weight**2 * (np.einsum("ik,ik->i", e1, e1)[cand] - 2 * dot)
             p2p = cand[np.arange(len(cand)), np.argmin(cost, axis=1)]
     return p2p
