@@ -27,7 +27,11 @@ def test_prepare_sphere(cfg, tmp_path):
     assert p.geodesics.dtype == np.float32 and p.geodesics.shape == (p.n_vertices,) * 2
     # provenance covers every vertex of the input
     assert p.provenance.n_input == mesh.n_vertices
-    assert set(p.timings) == {"resample", "laplacian", "eigenpairs", "geodesics", "descriptors"}
+    assert set(p.timings) == {"resample", "laplacian", "eigenpairs", "geodesics", "descriptors", "input basis"}
+    # the input file's own eigenbasis (for the refinement at its resolution), mass-orthonormal
+    e, m = p.input_evecs, p.input_mass
+    assert e.shape == (mesh.n_vertices, 30) and m.shape == (mesh.n_vertices,)
+    np.testing.assert_allclose(e.T @ (m[:, None] * e), np.eye(30), atol=1e-6)
 
 
 def test_cache_hit_gives_identical_arrays(cfg, tmp_path):

@@ -60,6 +60,9 @@ class SpectralConfig:
     n_eigen: int = param(100, "Number k_max of Laplace-Beltrami eigenpairs computed per mesh.", (10, 500))
     laplacian: str = param("auto", "auto (libigl cotangent, robust-laplacian if not manifold), cotan, robust.",
                            choices=("auto", "cotan", "robust"))
+    input_max_vertices: int = param(
+        25000, "Also compute the input file's own eigenbasis (n_eigen pairs) when it has at most this many vertices, "
+        "for the final refinement of maps at the file's resolution (match.input_refine); 0 = never.", (0, None))
 
 
 @dataclass
@@ -122,6 +125,18 @@ class MatchConfig:
                                   "(measured 1.4e-7 below it at N = 2000) and the assignment is 1.6x faster.",
                                   (0.0, 0.01))
     pmf_samples: int = param(500, "Correspondences used by the filter's kernels (0 = all; fewer is faster).", (0, None))
+    input_refine: bool = param(True, "Refine the map at the input files' resolution with their own eigenbases "
+                               "(engine/input_refine.py; files up to spectral.input_max_vertices): removes the "
+                               "quantisation to N resampled vertices.")
+    input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
+                                "kept when it does not raise the distortion.")
+    input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",
+                                    (1, 50))
+    input_zoomout_samples: int = param(2000, "Input refinement: input vertices (those nearest to the resampled "
+                                       "ones) used by ZoomOut's intermediate maps; 0 = all (slower).", (0, None))
+    input_refine_neighbours: int = param(16, "Input refinement: each image moves to the nearby vertex (among this "
+                                         "many nearest in space) with the closest spectral embedding; 0 or 1 = off.",
+                                         (0, 256))
     reflection: str = param("auto", "Match the target as a mirror image: auto (decide by extrinsic fits), "
                             "never, always.",
                             choices=("auto", "never", "always"))

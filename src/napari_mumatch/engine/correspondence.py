@@ -44,6 +44,9 @@ class Correspondence:
         geodesic distance; 0 for an isometry.
     bijective : bool
         True when ``p2p`` is a permutation (after the product manifold filter).
+    input_refined : dict
+        Which steps of the refinement at the files' resolution were kept
+        (``{"zoomout": bool, "polish": bool}``; empty when it did not run).
     """
 
     source_name: str
@@ -56,6 +59,7 @@ class Correspondence:
     distortion: float
     bijective: bool
     reflection_scores: dict = field(default_factory=dict)
+    input_refined: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
 
     @property
@@ -75,7 +79,8 @@ class Correspondence:
             "p2p": self.p2p, "p2p_inverse": self.p2p_inverse, "fmap": self.fmap, "input_map": self.input_map,
             "reflected": np.bool_(self.reflected), "distortion": np.float64(self.distortion),
             "bijective": np.bool_(self.bijective), "names": np.array([self.source_name, self.target_name]),
-            "extra": np.str_(json.dumps({"reflection_scores": self.reflection_scores, "timings": self.timings})),
+            "extra": np.str_(json.dumps({"reflection_scores": self.reflection_scores, "timings": self.timings,
+                                            "input_refined": self.input_refined})),
         }
 
     @classmethod
@@ -83,7 +88,7 @@ class Correspondence:
         extra = json.loads(str(a["extra"]))
         return cls(str(a["names"][0]), str(a["names"][1]), a["p2p"], a["p2p_inverse"], a["fmap"], a["input_map"],
                    bool(a["reflected"]), float(a["distortion"]), bool(a["bijective"]),
-                   extra["reflection_scores"], extra["timings"])
+                   extra["reflection_scores"], extra.get("input_refined", {}), extra["timings"])
 
 
 def input_resolution_map(p2p, source_provenance, target_provenance, target_resampled=None, target_input=None):

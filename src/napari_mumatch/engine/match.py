@@ -28,6 +28,7 @@ from . import refine as rf
 from .config import Config
 from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
+from .input_refine import refine_input_map
 from .mesh import boundary_edges
 from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
@@ -398,10 +399,18 @@ def _match(source, target, config, descriptors, warn):
         inverse = rf.invert_pointmap(p2p, target.n_vertices)
     else:
         inverse = rf.pointmap_12_from_fmap(C, s1.p.evecs, s2.p.evecs)
+    input_map = input_resolution_map(p2p, source.provenance, target.provenance, target.vertices,
+                                     target.input_vertices)
+    refined = {}
+    if mc.input_refine and source.input_evecs is not None and target.input_evecs is not None:
+        t0 = time.perf_counter()
+        input_map, refined = refine_input_map(input_map, source, target, mc, lambda q: _distortion(q, target, source, mc),
+                                              threads=match_threads(mc))
+        timings["input_refine"] = time.perf_counter() - t0
     timings["wall"] = time.perf_counter() - wall
     return Correspondence(
         source_name=source.name, target_name=target.name, p2p=np.asarray(p2p, np.int64),
         p2p_inverse=np.asarray(inverse, np.int64), fmap=C,
-        input_map=input_resolution_map(p2p, source.provenance, target.provenance, target.vertices, target.input_vertices),
+        input_map=input_map, input_refined=refined,
         reflected=bool(reflected), distortion=float(dist), bijective=bijective, reflection_scores=scores, timings=timings,
     )

@@ -20,12 +20,13 @@ from . import descriptors, geodesics, spectral
 from .cache import Cache, content_key
 from .config import Config
 from .errors import MeshError
+from .input_refine import input_basis
 from .memory import check_budget, estimate_dense_bytes
 from .mesh import Mesh
 from .mesh_io import read_mesh
 from .resample import Provenance, resample
 
-STAGES = ("resample", "laplacian", "eigenpairs", "geodesics", "descriptors")
+STAGES = ("resample", "laplacian", "eigenpairs", "geodesics", "descriptors", "input basis")
 MAX_COORDINATE = 1e30  # larger coordinates make areas and Laplacian entries overflow
 N_GEODESIC_SAMPLES = 256  # sources used for mu(G) when the dense matrix is not kept
 #: Peak bytes per input vertex of preparing a large mesh (the mesh itself, ACVD,
@@ -69,6 +70,8 @@ class PreparedMesh:
     provenance: Provenance
     n_input_vertices: int
     input_vertices: np.ndarray | None = None
+    input_evecs: np.ndarray | None = None
+    input_mass: np.ndarray | None = None
     report: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     from_cache: bool = False
@@ -95,8 +98,9 @@ class PreparedMesh:
         }
         if self.geodesics is not None:
             arrays["geodesics"] = self.geodesics
-        if self.input_vertices is not None:
-            arrays["input_vertices"] = self.input_vertices
+        for key in ("input_vertices", "input_evecs", "input_mass"):
+            if getattr(self, key) is not None:
+                arrays[key] = getattr(self, key)
         arrays.update({f"prov_{k}": v for k, v in self.provenance.to_arrays().items()})
         return arrays
 
@@ -107,7 +111,7 @@ class PreparedMesh:
             name=name, vertices=a["vertices"], faces=a["faces"], mass=a["mass"], evals=a["evals"],
             evecs=a["evecs"], geodesics=a.get("geodesics"), mean_geodesic=float(a["mean_geodesic"]),
             descriptors=a["descriptors"], provenance=prov, n_input_vertices=int(a["n_input_vertices"]),
-            input_vertices=a.get("input_vertices"),
+            input_vertices=a.get("input_vertices"), input_evecs=a.get("input_evecs"), input_mass=a.get("input_mass"),
             report=json.loads(str(a["report"])), timings=json.loads(str(a["timings"])), from_cache=from_cache,
         )
 
@@ -230,12 +234,22 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     desc = descriptors.signatures(evals, evecs, mass, dc.n_hks, dc.n_wks, dc.n_eigen, dc.wks_variance)
     done("descriptors")
 
+    stage("input basis")
+    in_evecs = in_mass = None
+    if 0 < mesh.n_vertices <= sc.input_max_vertices:
+        try:
+            in_evecs, in_mass = input_basis(mesh.vertices, mesh.faces, k)
+        except (MeshError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # lifted map kept as is
+            _log.info("%s: no input-resolution eigenbasis (%s)", mesh.name, exc)
+    done("input basis")
+
     report = dict(rep)
-    report.update(laplacian=used, n_eigen=int(k), geodesics=gc.method, dense_geodesics=G is not None)
+    report.update(laplacian=used, n_eigen=int(k), geodesics=gc.method, dense_geodesics=G is not None,
+                  input_basis=in_evecs is not None)
     return PreparedMesh(
         name=mesh.name, vertices=v, faces=f, mass=mass, evals=evals, evecs=evecs, geodesics=G,
         mean_geodesic=float(mu), descriptors=desc, provenance=prov, n_input_vertices=mesh.n_vertices,
-        input_vertices=mesh.vertices,
+        input_vertices=mesh.vertices, input_evecs=in_evecs, input_mass=in_mass,
         report=report, timings=timings,
     )
 

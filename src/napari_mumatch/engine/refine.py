@@ -23,11 +23,13 @@ from scipy.spatial import cKDTree
 from .errors import MumatchError
 
 
-def _nearest(data, query, chunk=2048):
+def _nearest(data, query, chunk=2048, threads: int = 1):
     """Index of the nearest row of ``data`` for each row of ``query`` (Euclidean).
 
     A k-d tree (scipy) in low dimension; above 16 dimensions spectral embeddings
-    make it slower than brute force, done here in BLAS-sized chunks.
+    make it slower than brute force, done here in BLAS-sized chunks (on ``threads``
+    threads: numpy releases the GIL in the products, and on small machines two
+    single-threaded products beat one two-threaded OpenBLAS product).
     """
     if data.shape[1] <= 16:
         return cKDTree(data).query(query, k=1, workers=-1)[1]
@@ -36,12 +38,25 @@ def _nearest(data, query, chunk=2048):
     data, query = np.asarray(data, np.float32), np.asarray(query, np.float32)
     sq = np.einsum("ij,ij->i", data, data)
     out = np.empty(len(query), dtype=np.int64)
-    for s in range(0, len(query), chunk):
+
+    def block(s):
         out[s : s + chunk] = np.argmin(sq[None] - 2 * query[s : s + chunk] @ data.T, axis=1)
+
+    if threads > 1:
+        chunk = min(chunk, -(-len(query) // threads))
+    starts = range(0, len(query), chunk)
+    if threads > 1 and len(query) > chunk:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(block, starts))
+    else:
+        for s in starts:
+            block(s)
     return out
 
 
-def pointmap_from_fmap(C, evecs1, evecs2):
+def pointmap_from_fmap(C, evecs1, evecs2, threads: int = 1):
     """Point map ``p2p_21`` from a functional map by nearest neighbours (pyFM style).
 
     Vertex ``i`` of shape 2 goes to the vertex ``j`` of shape 1 whose embedding
@@ -57,7 +72,7 @@ def pointmap_from_fmap(C, evecs1, evecs2):
     p2p_21 : (N2,) int array
     """
     k2, k1 = C.shape
-    return _nearest(evecs1[:, :k1] @ C.T, evecs2[:, :k2])
+    return _nearest(evecs1[:, :k1] @ C.T, evecs2[:, :k2], threads=threads)
 
 
 def pointmap_12_from_fmap(C, evecs1, evecs2):
@@ -165,7 +180,7 @@ def fmap_from_pointmap(p2p_21, evecs1, evecs2, mass2=None):
     return evecs2.T @ (mass2[:, None] * pulled)
 
 
-def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, return_all=False):
+def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, return_all=False, threads: int = 1):
     """ZoomOut spectral upsampling (Melzi et al. 2019; paper eqs. 12-15).
 
     Alternates a nearest-neighbour point map and the functional map of that point
@@ -184,6 +199,8 @@ def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, re
         (as in the ZoomOut paper): much faster, the last map is at full resolution.
     return_all : bool
         Also return the full-resolution point map ``p2p_21`` of the final ``C``.
+    threads : int
+        Threads for the nearest-neighbour searches (results do not depend on it).
 
     Returns
     -------
@@ -202,14 +219,14 @@ def zoomout(C, evecs1, evecs2, mass2=None, k_max=100, step=1, subsample=None, re
         # columns (the QR of a column prefix is the prefix of the QR): no lstsq per step.
         q, r = np.linalg.qr(ph2[:, :k_max])
     while k < k_max:
-        p2p = pointmap_from_fmap(C, ph1, ph2)
+        p2p = pointmap_from_fmap(C, ph1, ph2, threads)
         k = min(k + step, k_max)
         if m2 is None:
             C = scipy.linalg.solve_triangular(r[:k, :k], q[:, :k].T @ ph1[p2p, :k])
         else:
             C = fmap_from_pointmap(p2p, ph1[:, :k], ph2[:, :k], m2)
     if return_all:
-        return C, pointmap_from_fmap(C, evecs1, evecs2)
+        return C, pointmap_from_fmap(C, evecs1, evecs2, threads)
     return C
 
 

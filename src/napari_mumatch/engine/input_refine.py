@@ -1,0 +1,138 @@
+"""Final refinement of a map at the input files' own resolution.
+
+Matching runs on meshes resampled to N vertices, and a map between them is
+quantised to N target vertices: on FAUST the true map, taken through N = 2000
+resampled meshes and lifted to the ~5000-vertex files, already has a mean error
+of 1.1 (x100, docs/benchmarks.md). This step removes that floor. Each input mesh
+gets its own Laplace-Beltrami eigenbasis (computed once, in the preparation, for
+files up to ``spectral.input_max_vertices``), and the lifted map is refined with
+it in two ways:
+
+1. **ZoomOut again at input resolution** from a small basis (``match.k``) to
+   ``match.k_max``, started from the lifted map. Kept only when it does not raise
+   the map's geodesic distortion, measured on the resampled meshes (whose dense
+   geodesics exist): on near-isometric pairs (FAUST) it repairs partly wrong
+   regions and sharpens the map, on non-isometric ones (teeth of different
+   families) it can undo the extrinsically coupled refinement, and the distortion
+   tells the two apart.
+2. **A local spectral polish**: each source vertex moves to the target vertex,
+   among the ``match.input_refine_neighbours`` nearest in space to its current
+   image, whose spectral embedding (the functional map of the current map, size
+   ``k_max``) is closest. A few iterations; it cannot move a point far, so it is
+   always applied.
+
+pyFM matches at full resolution and has no notion of a resampled proxy, so there
+is no library routine for this transfer; it is a few lines over
+:func:`.refine.zoomout` and :func:`.refine.fmap_from_pointmap`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import refine as rf
+from . import spectral
+from .errors import MeshError
+
+
+def input_basis(vertices, faces, k: int):
+    """Eigenbasis of an input mesh on its used vertices: ``(evecs, mass)`` over all vertices.
+
+    Vertices no face uses get zero rows and zero mass (they keep their lifted image).
+    Raises :class:`~.errors.MeshError` when the eigenproblem cannot be solved.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    used = np.unique(faces)
+    remap = np.full(len(vertices), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    L, mass, _ = spectral.laplacian(vertices[used], remap[faces], "auto")
+    if not (np.isfinite(mass).all() and (mass > 0).all()):
+        raise MeshError("the input mesh has vertices of zero area; its eigenbasis is not defined.")
+    _, ev = spectral.eigenpairs(L, mass, min(k, len(used) - 2))
+    evecs = np.zeros((len(vertices), ev.shape[1]))
+    evecs[used] = ev
+    m = np.zeros(len(vertices))
+    m[used] = mass
+    return evecs, m
+
+
+def to_resampled(input_map, source_provenance, target_provenance):
+    """An input-resolution map taken back to the resampled meshes (nearest vertices both ends)."""
+    src = np.asarray(source_provenance.input_vertex)
+    return np.asarray(target_provenance.resampled_vertex)[np.asarray(input_map)[src]]
+
+
+def _samples(p, n: int):
+    """About ``n`` evenly spread input vertices: those nearest to the resampled vertices."""
+    idx = np.unique(np.asarray(p.provenance.input_vertex))
+    idx = idx[np.asarray(p.input_mass)[idx] > 0]
+    if len(idx) > n:
+        idx = idx[np.linspace(0, len(idx) - 1, n).astype(np.int64)]
+    return idx
+
+
+def local_polish(p2p_21, vertices1, evecs1, evecs2, mass2, k: int, neighbours: int = 16, iterations: int = 3):
+    """Move each image to the spatially nearby vertex with the closest spectral embedding.
+
+    ``p2p_21`` maps shape 2 (source) to shape 1 (target); ``evecs`` are the input
+    bases, ``mass2`` the source's vertex areas; rows of zero mass are left alone.
+    """
+    p2p = np.array(p2p_21, dtype=np.int64)
+    movable = np.flatnonzero(np.asarray(mass2) > 0)
+    tree = cKDTree(np.asarray(vertices1))
+    neighbours = min(neighbours, len(vertices1))
+    e1, e2 = evecs1[:, :k], evecs2[:, :k]
+    q = np.asarray(e2[movable], np.float32)
+    for _ in range(iterations):
+        C = rf.fmap_from_pointmap(p2p, e1, e2, mass2)
+        emb1 = (e1 @ C.T).astype(np.float32)
+        _, cand = tree.query(np.asarray(vertices1)[p2p[movable]], k=neighbours, workers=-1)
+        # |a - b|^2 without |b|^2 (the same for every candidate of a row)
+        d = np.einsum("ij,ij->i", emb1, emb1)[cand] - 2 * np.einsum("ijk,ik->ij", emb1[cand], q)
+        p2p[movable] = cand[np.arange(len(cand)), d.argmin(1)]
+    return p2p
+
+
+def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1):
+    """Refine ``input_map`` (source file -> target file) with the input bases of both meshes.
+
+    Parameters
+    ----------
+    input_map : (n_source_input,) int array
+    source, target : PreparedMesh
+        With ``input_evecs`` / ``input_mass`` (see :func:`input_basis`).
+    mc : MatchConfig
+    distortion : callable(p2p_resampled) -> float
+        The distortion of a map between the resampled meshes (source -> target).
+    threads : int
+        Threads for the nearest-neighbour searches (results do not depend on it).
+
+    Returns
+    -------
+    input_map : int array, and a dict saying which steps were kept.
+    """
+    e1, m1 = target.input_evecs, target.input_mass
+    e2, m2 = source.input_evecs, source.input_mass
+    k_max = min(mc.k_max, e1.shape[1], e2.shape[1])
+    k0 = max(2, min(mc.k, k_max // 2))
+    info = {"zoomout": False, "polish": False}
+    current = np.asarray(input_map, dtype=np.int64)
+    if mc.input_zoomout:
+        C = rf.fmap_from_pointmap(current, e1[:, :k0], e2[:, :k0], m2)
+        sub = None
+        if mc.input_zoomout_samples:
+            sub = (_samples(target, mc.input_zoomout_samples), _samples(source, mc.input_zoomout_samples))
+        _, zoomed = rf.zoomout(C, e1, e2, m2, k_max, mc.input_zoomout_step, subsample=sub, return_all=True,
+                               threads=threads)
+        # vertices of zero mass (unused by faces) keep their lifted image
+        zoomed = np.where(m2 > 0, zoomed, current)
+        before = distortion(to_resampled(current, source.provenance, target.provenance))
+        after = distortion(to_resampled(zoomed, source.provenance, target.provenance))
+        if after <= before:
+            current, info["zoomout"] = zoomed, True
+    if mc.input_refine_neighbours > 1:
+        current = local_polish(current, target.input_vertices, e1, e2, m2, k_max, mc.input_refine_neighbours)
+        info["polish"] = True
+    return current, info

@@ -1,0 +1,94 @@
+"""The refinement of maps at the input files' resolution (engine/input_refine.py)."""
+
+import numpy as np
+import pytest
+
+from napari_mumatch.engine.cache import Cache
+from napari_mumatch.engine.config import Config
+from napari_mumatch.engine.input_refine import input_basis, local_polish
+from napari_mumatch.engine.match import match
+from napari_mumatch.engine.mesh import Mesh
+from napari_mumatch.engine.prepare import prepare
+
+from .conftest import icosphere
+from .test_match import _blob, _error, _rotation
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    # resampled to far fewer vertices than the files have: the lifted map is quantised
+    return (Config().replace("resample", n_vertices=400).replace("spectral", n_eigen=60)
+            .replace("descriptors", n_eigen=60, n_hks=16, n_wks=16).replace("match", k_max=50))
+
+
+@pytest.fixture(scope="module")
+def isometric_pair():
+    """A 2562-vertex blob and a rigidly moved, renumbered copy: the true map is a permutation."""
+    v, f = icosphere(4)
+    src = Mesh(_blob(v), f, name="source")
+    perm = np.random.default_rng(2).permutation(len(v))
+    inv = np.argsort(perm)
+    tgt = Mesh((_blob(v) @ _rotation(5).T + [1.0, 2.0, -3.0])[perm], inv[f], name="target")
+    return src, tgt, inv  # truth: source vertex i -> target vertex inv[i]
+
+
+def test_input_basis_is_mass_orthonormal_and_skips_unused_vertices():
+    v, f = icosphere(3)
+    v = np.vstack([v, [[5.0, 5.0, 5.0]]])  # a vertex no face uses
+    evecs, mass = input_basis(v, f, 20)
+    assert evecs.shape == (len(v), 20) and mass[-1] == 0 and not evecs[-1].any()
+    np.testing.assert_allclose(evecs.T @ (mass[:, None] * evecs), np.eye(20), atol=1e-8)
+
+
+def test_refinement_at_input_resolution_beats_the_lifted_map(cfg, isometric_pair):
+    src, tgt, truth = isometric_pair
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    lifted = match(ps, pt, cfg.replace("match", input_refine=False))
+    refined = match(ps, pt, cfg)
+    e0, e1 = _error(tgt, lifted.input_map, truth).mean(), _error(tgt, refined.input_map, truth).mean()
+    assert lifted.input_refined == {} and refined.input_refined["polish"]
+    # the lifted map is quantised to 400 resampled vertices; the refined one is not
+    assert e1 < 0.6 * e0, (e0, e1)
+    assert np.mean(refined.input_map == truth) > 3 * np.mean(lifted.input_map == truth)
+
+
+def test_local_polish_only_moves_points_nearby(isometric_pair):
+    src, tgt, truth = isometric_pair
+    e_s, m_s = input_basis(src.vertices, src.faces, 30)
+    e_t, _ = input_basis(tgt.vertices, tgt.faces, 30)
+    # start from the truth shifted to a neighbouring vertex: the polish must bring most back
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(tgt.vertices).query(tgt.vertices[truth], k=2)
+    start = nn[:, 1]
+    out = local_polish(start, tgt.vertices, e_t, e_s, m_s, 30, neighbours=8)
+    moved = np.linalg.norm(tgt.vertices[out] - tgt.vertices[start], axis=1)
+    spacing = np.linalg.norm(tgt.vertices[nn[:, 1]] - tgt.vertices[nn[:, 0]], axis=1).max()
+    assert moved.max() <= 4 * spacing  # at most 8 neighbours away, 3 iterations
+    assert np.mean(out == truth) > 0.5 > np.mean(start == truth)
+
+
+def test_input_basis_is_cached_and_optional(cfg, isometric_pair, tmp_path):
+    src, _, _ = isometric_pair
+    cache = Cache(tmp_path)
+    a = prepare(src, cfg, cache=cache)
+    b = prepare(Mesh(src.vertices.copy(), src.faces.copy(), name="source"), cfg, cache=cache)
+    assert b.from_cache and np.array_equal(a.input_evecs, b.input_evecs)
+    off = prepare(src, cfg.replace("spectral", input_max_vertices=1000), cache=cache)
+    assert off.input_evecs is None and not off.report["input_basis"]
+
+
+@pytest.mark.parametrize("before, after, kept", [(0.2, 0.1, True), (0.1, 0.2, False)])
+def test_input_zoomout_is_kept_only_when_it_lowers_the_distortion(cfg, isometric_pair, before, after, kept):
+    from napari_mumatch.engine.input_refine import refine_input_map
+
+    src, tgt, truth = isometric_pair
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    start = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
+    values = iter([before, after])
+    mc = cfg.replace("match", input_refine_neighbours=0).match  # the zoomout step alone
+    out, info = refine_input_map(start, ps, pt, mc, lambda q: next(values))
+    assert info == {"zoomout": kept, "polish": False}
+    assert np.array_equal(out, start) != kept
