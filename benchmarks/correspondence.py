@@ -237,6 +237,8 @@ def main():
         cfgs["ours, with the filter (--pmf)"] = cfg.replace("match", pmf=True)
         cfgs["ours, map lifted without the input refinement"] = cfg.replace("match", input_refine=False)
         cfgs["ours, input refinement: local polish only"] = cfg.replace("match", input_zoomout=False)
+        cfgs["ours, input refinement of coupled maps: always"] = cfg.replace("match", input_refine_coupled="always")
+        cfgs["ours, input refinement of coupled maps: gated"] = cfg.replace("match", input_refine_coupled="gated")
         cfgs["ours, no descriptor commutativity (w_dcomm 0)"] = cfg.replace("match", w_dcomm=0.0)
         cfgs["ours, no coupled refinement"] = cfg.replace("match", coupled=False)
         cfgs["ours, coupled as pure non-rigid ICP"] = cfg.replace("match", coupled_spectral_weight=0.0)

@@ -92,3 +92,19 @@ def test_input_zoomout_is_kept_only_when_it_lowers_the_distortion(cfg, isometric
     out, info = refine_input_map(start, ps, pt, mc, lambda q: next(values))
     assert info == {"zoomout": kept, "polish": False}
     assert np.array_equal(out, start) != kept
+
+
+def test_unused_vertices_are_left_out(cfg, isometric_pair):
+    """A vertex no face uses keeps its lifted image, and no vertex is mapped onto one."""
+    src, tgt, truth = isometric_pair
+    stray = np.array([[0.0, 0.0, 0.0]])  # inside the shape, closest to nothing in particular
+    src2 = Mesh(np.vstack([src.vertices, stray]), src.faces, name="source")
+    tgt2 = Mesh(np.vstack([tgt.vertices, stray @ _rotation(5).T + [1.0, 2.0, -3.0]]), tgt.faces, name="target")
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src2, cfg, cache=cache), prepare(tgt2, cfg, cache=cache)
+    lifted = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
+    refined = match(ps, pt, cfg)
+    assert refined.input_refined["polish"]
+    assert refined.input_map[-1] == lifted[-1]
+    assert not np.any(refined.input_map[:-1] == tgt.n_vertices)
+    assert _error(tgt, refined.input_map[:-1], truth).mean() < 0.6 * _error(tgt, lifted[:-1], truth).mean()

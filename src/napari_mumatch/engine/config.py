@@ -128,6 +128,11 @@ class MatchConfig:
     input_refine: bool = param(True, "Refine the map at the input files' resolution with their own eigenbases "
                                "(engine/input_refine.py; files up to spectral.input_max_vertices): removes the "
                                "quantisation to N resampled vertices.")
+    input_refine_coupled: str = param(
+        "never", "Input refinement of maps that come from the coupled refinement: never (they are extrinsic fits, "
+        "and the intrinsic refinement moved them away from the TEETH landmarks: mean 6.07 -> 6.26), gated (kept "
+        "when it does not raise the distortion), always (FAUST mean 3.09 -> 2.92; docs/benchmarks.md).",
+        choices=("always", "gated", "never"))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
     input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",

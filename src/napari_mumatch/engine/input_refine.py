@@ -64,10 +64,13 @@ def to_resampled(input_map, source_provenance, target_provenance):
     return np.asarray(target_provenance.resampled_vertex)[np.asarray(input_map)[src]]
 
 
-def _samples(p, n: int):
-    """About ``n`` evenly spread input vertices: those nearest to the resampled vertices."""
-    idx = np.unique(np.asarray(p.provenance.input_vertex))
-    idx = idx[np.asarray(p.input_mass)[idx] > 0]
+def _samples(p, used, n: int):
+    """About ``n`` evenly spread vertices (positions in ``used``): the input vertices nearest to
+    the resampled ones."""
+    pos = np.full(p.n_input_vertices, -1, dtype=np.int64)
+    pos[used] = np.arange(len(used))
+    idx = np.unique(pos[np.asarray(p.provenance.input_vertex)])
+    idx = idx[idx >= 0]
     if len(idx) > n:
         idx = idx[np.linspace(0, len(idx) - 1, n).astype(np.int64)]
     return idx
@@ -76,27 +79,30 @@ def _samples(p, n: int):
 def local_polish(p2p_21, vertices1, evecs1, evecs2, mass2, k: int, neighbours: int = 16, iterations: int = 3):
     """Move each image to the spatially nearby vertex with the closest spectral embedding.
 
-    ``p2p_21`` maps shape 2 (source) to shape 1 (target); ``evecs`` are the input
-    bases, ``mass2`` the source's vertex areas; rows of zero mass are left alone.
+    ``p2p_21`` maps shape 2 (source) to shape 1 (target); ``evecs`` are mass-orthonormal
+    bases of the two meshes, ``mass2`` the source's vertex areas.
     """
     p2p = np.array(p2p_21, dtype=np.int64)
-    movable = np.flatnonzero(np.asarray(mass2) > 0)
     tree = cKDTree(np.asarray(vertices1))
     neighbours = min(neighbours, len(vertices1))
     e1, e2 = evecs1[:, :k], evecs2[:, :k]
-    q = np.asarray(e2[movable], np.float32)
+    q = np.asarray(e2, np.float32)
+    rows = np.arange(len(p2p))
     for _ in range(iterations):
         C = rf.fmap_from_pointmap(p2p, e1, e2, mass2)
         emb1 = (e1 @ C.T).astype(np.float32)
-        _, cand = tree.query(np.asarray(vertices1)[p2p[movable]], k=neighbours, workers=-1)
+        _, cand = tree.query(np.asarray(vertices1)[p2p], k=neighbours, workers=-1)
         # |a - b|^2 without |b|^2 (the same for every candidate of a row)
         d = np.einsum("ij,ij->i", emb1, emb1)[cand] - 2 * np.einsum("ijk,ik->ij", emb1[cand], q)
-        p2p[movable] = cand[np.arange(len(cand)), d.argmin(1)]
+        p2p = cand[rows, d.argmin(1)]
     return p2p
 
 
-def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1):
+def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1, gate: bool = False):
     """Refine ``input_map`` (source file -> target file) with the input bases of both meshes.
+
+    Only vertices that faces use take part (the others have no area and keep their
+    lifted images; no vertex is mapped to one of them).
 
     Parameters
     ----------
@@ -113,26 +119,40 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
     -------
     input_map : int array, and a dict saying which steps were kept.
     """
-    e1, m1 = target.input_evecs, target.input_mass
-    e2, m2 = source.input_evecs, source.input_mass
+    used1, used2 = np.flatnonzero(target.input_mass > 0), np.flatnonzero(source.input_mass > 0)
+    e1, e2 = target.input_evecs[used1], source.input_evecs[used2]
+    m2 = source.input_mass[used2]
+    v1 = np.asarray(target.input_vertices)[used1]
     k_max = min(mc.k_max, e1.shape[1], e2.shape[1])
     k0 = max(2, min(mc.k, k_max // 2))
     info = {"zoomout": False, "polish": False}
-    current = np.asarray(input_map, dtype=np.int64)
+    out = np.array(input_map, dtype=np.int64)
+    # the lifted images as positions in used1 (an image on an unused vertex: the nearest used one)
+    current = cKDTree(v1).query(np.asarray(target.input_vertices)[out[used2]])[1]
+
+    def full(p2p_used):
+        result = out.copy()
+        result[used2] = used1[p2p_used]
+        return result
+
     if mc.input_zoomout:
         C = rf.fmap_from_pointmap(current, e1[:, :k0], e2[:, :k0], m2)
         sub = None
         if mc.input_zoomout_samples:
-            sub = (_samples(target, mc.input_zoomout_samples), _samples(source, mc.input_zoomout_samples))
+            sub = (_samples(target, used1, mc.input_zoomout_samples), _samples(source, used2, mc.input_zoomout_samples))
         _, zoomed = rf.zoomout(C, e1, e2, m2, k_max, mc.input_zoomout_step, subsample=sub, return_all=True,
                                threads=threads)
-        # vertices of zero mass (unused by faces) keep their lifted image
-        zoomed = np.where(m2 > 0, zoomed, current)
-        before = distortion(to_resampled(current, source.provenance, target.provenance))
-        after = distortion(to_resampled(zoomed, source.provenance, target.provenance))
+        before = distortion(to_resampled(full(current), source.provenance, target.provenance))
+        after = distortion(to_resampled(full(zoomed), source.provenance, target.provenance))
         if after <= before:
             current, info["zoomout"] = zoomed, True
     if mc.input_refine_neighbours > 1:
-        current = local_polish(current, target.input_vertices, e1, e2, m2, k_max, mc.input_refine_neighbours)
+        current = local_polish(current, v1, e1, e2, m2, k_max, mc.input_refine_neighbours)
         info["polish"] = True
-    return current, info
+    if gate:
+        before = distortion(to_resampled(out, source.provenance, target.provenance))
+        after = distortion(to_resampled(full(current), source.provenance, target.provenance))
+        info["gate"] = [float(before), float(after)]
+        if after > before:
+            return out, {"zoomout": False, "polish": False, "gate": info["gate"]}
+    return full(current), info

@@ -383,7 +383,7 @@ def _match(source, target, config, descriptors, warn):
             best[c[1]] = c
     scores = {c[0]: float(c[4]) for c in cands}
     chosen = _choose_hand(best, residuals, source, target, mc)
-    _, reflected, C, p2p, dist = chosen
+    chosen_name, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
         t0 = time.perf_counter()
@@ -402,10 +402,15 @@ def _match(source, target, config, descriptors, warn):
     input_map = input_resolution_map(p2p, source.provenance, target.provenance, target.vertices,
                                      target.input_vertices)
     refined = {}
-    if mc.input_refine and source.input_evecs is not None and target.input_evecs is not None:
+    # an extrinsically coupled map is kept as it is: the intrinsic refinements pull it back
+    # towards the intrinsic optimum, which on non-isometric pairs is the wrong map
+    coupled = chosen_name.endswith("+coupled")
+    skip = coupled and mc.input_refine_coupled == "never"
+    if mc.input_refine and not skip and source.input_evecs is not None and target.input_evecs is not None:
         t0 = time.perf_counter()
         input_map, refined = refine_input_map(input_map, source, target, mc, lambda q: _distortion(q, target, source, mc),
-                                              threads=match_threads(mc))
+                                              threads=match_threads(mc),
+                                              gate=coupled and mc.input_refine_coupled == "gated")
         timings["input_refine"] = time.perf_counter() - t0
     timings["wall"] = time.perf_counter() - wall
     return Correspondence(
