@@ -69,3 +69,12 @@ def test_bad_mesh_is_refused(cfg):
     v = np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], float)
     with pytest.raises(MeshError, match="NaN"):
         prepare(Mesh(v, [[0, 1, 2]]), cfg, cache=Cache(enabled=False))
+
+
+def test_input_basis_first_gives_the_same_preparation(cfg):
+    mesh = ellipsoid_mesh((1.0, 0.6, 0.4), subdivisions=3)
+    a = prepare(mesh, cfg, cache=Cache(enabled=False))
+    b = prepare(mesh, cfg, cache=Cache(enabled=False), input_basis_first=True)
+    for k, v in a.to_arrays().items():
+        if k != "timings":
+            np.testing.assert_array_equal(v, b.to_arrays()[k], err_msg=k)

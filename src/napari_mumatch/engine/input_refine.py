@@ -39,8 +39,14 @@ from .errors import MeshError
 def input_basis(vertices, faces, k: int):
     """Eigenbasis of an input mesh on its used vertices: ``(evecs, mass)`` over all vertices.
 
+    The ``k`` smallest eigenpairs by shift-invert Lanczos (:func:`.spectral.eigenpairs`).
     Vertices no face uses get zero rows and zero mass (they keep their lifted image).
-    Raises :class:`~.errors.MeshError` when the eigenproblem cannot be solved.
+    Raises :class:`~.errors.MeshError` when the problem cannot be solved.
+
+    A cheaper basis, the resampled eigenvectors interpolated onto these vertices and
+    improved by 1-3 steps of inverse iteration with a Rayleigh-Ritz projection (5x
+    faster), was measured and dropped: it raised the FAUST error of the refined maps
+    (2.37 -> 2.55 on every third pair), as did 80 exact eigenpairs instead of 100 (2.48).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)

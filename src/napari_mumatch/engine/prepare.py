@@ -129,7 +129,7 @@ def _cache(config: Config, cache: Cache | None) -> Cache:
 
 
 def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None, progress=None,
-            warn=None) -> PreparedMesh:
+            warn=None, input_basis_first: bool = False) -> PreparedMesh:
     """Prepare a mesh for matching (cached).
 
     Defects of the input (duplicate or unused vertices, zero-area faces,
@@ -150,6 +150,11 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
         Called before each stage (for progress bars).
     warn : callable(str), optional
         Receives each one-line warning; default: the ``napari_mumatch`` logger.
+    input_basis_first : bool
+        Compute the input file's eigenbasis before the other stages instead of after
+        them (the same result). ARPACK holds the GIL, so two preparations on two
+        threads run faster when their eigensolvers do not coincide
+        (:func:`.workflows.match_files` starts one of them this way).
 
     Raises
     ------
@@ -173,7 +178,7 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
         check_budget(RESAMPLE_BYTES_PER_VERTEX * mesh.n_vertices,
                      f"resampling {mesh.name} ({mesh.n_vertices:,} vertices)", config,
                      hint="decimate the mesh first or raise memory.budget")
-        prepared = _compute(mesh, config, progress)
+        prepared = _compute(mesh, config, progress, input_basis_first)
         cache.save(key, prepared.to_arrays())
     for message in prepared.report.get("warnings", []):
         (warn or _log.warning)(message)
@@ -186,7 +191,7 @@ def prepare_file(path: str | Path, config: Config | None = None, cache: Cache | 
     return prepare(read_mesh(path), config, cache, progress, warn)
 
 
-def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
+def _compute(mesh: Mesh, config: Config, progress=None, input_basis_first: bool = False) -> PreparedMesh:
     timings: dict[str, float] = {}
 
     def stage(name):
@@ -198,6 +203,20 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
         timings[name] = time.perf_counter() - timings[name]
 
     rc, sc, gc, dc = config.resample, config.spectral, config.geodesics, config.descriptors
+
+    def basis():
+        stage("input basis")
+        evecs_in = mass_in = None
+        if 0 < mesh.n_vertices <= sc.input_max_vertices:
+            try:
+                evecs_in, mass_in = input_basis(mesh.vertices, mesh.faces, min(sc.n_eigen, mesh.n_vertices - 2))
+            except (MeshError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # lifted map kept as is
+                _log.info("%s: no input-resolution eigenbasis (%s)", mesh.name, exc)
+        done("input basis")
+        return evecs_in, mass_in
+
+    if input_basis_first:
+        in_evecs, in_mass = basis()
     stage("resample")
     clean = {"auto": None, "always": True, "never": False}[rc.clean]
     res, prov, rep = resample(mesh, rc.n_vertices, clean=clean, seed=rc.seed, method=rc.method)
@@ -234,15 +253,9 @@ def _compute(mesh: Mesh, config: Config, progress=None) -> PreparedMesh:
     desc = descriptors.signatures(evals, evecs, mass, dc.n_hks, dc.n_wks, dc.n_eigen, dc.wks_variance)
     done("descriptors")
 
-    stage("input basis")
-    in_evecs = in_mass = None
-    if 0 < mesh.n_vertices <= sc.input_max_vertices:
-        try:
-            in_evecs, in_mass = input_basis(mesh.vertices, mesh.faces, k)
-        except (MeshError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # lifted map kept as is
-            _log.info("%s: no input-resolution eigenbasis (%s)", mesh.name, exc)
-    done("input basis")
 
+    if not input_basis_first:
+        in_evecs, in_mass = basis()
     report = dict(rep)
     report.update(laplacian=used, n_eigen=int(k), geodesics=gc.method, dense_geodesics=G is not None,
                   input_basis=in_evecs is not None)

@@ -36,11 +36,14 @@ def _nearest(data, query, chunk=2048, threads: int = 1):
     # float32: twice as fast, and single precision resolves embeddings of unit-area shapes
     # (the nearest neighbour only changes between near-equidistant vertices)
     data, query = np.asarray(data, np.float32), np.asarray(query, np.float32)
-    sq = np.einsum("ij,ij->i", data, data)
+    half_sq = 0.5 * np.einsum("ij,ij->i", data, data)
     out = np.empty(len(query), dtype=np.int64)
 
     def block(s):
-        out[s : s + chunk] = np.argmin(sq[None] - 2 * query[s : s + chunk] @ data.T, axis=1)
+        # argmin |q - d|^2 = argmax (q.d - |d|^2 / 2): one product, one in-place pass
+        prod = query[s : s + chunk] @ data.T
+        prod -= half_sq
+        out[s : s + chunk] = np.argmax(prod, axis=1)
 
     if threads > 1:
         chunk = min(chunk, -(-len(query) // threads))

@@ -110,8 +110,10 @@ def match_files(source, target, output, config: Config | None = None, force: boo
     cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
     src_mesh, tgt_mesh = read_mesh(source), read_mesh(target)
     # the two preparations are independent: on two threads when match.threads allows
-    ps, pt = parallel_map(lambda m: prepare(m, config, cache=cache, warn=warn), (src_mesh, tgt_mesh),
-                       match_threads(config.match))
+    # (the second starts with its input eigenbasis, so that the two GIL-bound eigensolvers
+    # run beside the other one's GIL-free stages instead of at the same time)
+    ps, pt = parallel_map(lambda job: prepare(job[0], config, cache=cache, warn=warn, input_basis_first=job[1]),
+                          ((src_mesh, False), (tgt_mesh, True)), match_threads(config.match))
     corr = match(ps, pt, config, descriptors=descriptors, warn=warn)
     write_csv(output, corr.input_map, src_mesh.vertices, tgt_mesh.vertices)
     return corr
