@@ -76,5 +76,6 @@ def test_input_basis_first_gives_the_same_preparation(cfg):
     a = prepare(mesh, cfg, cache=Cache(enabled=False))
     b = prepare(mesh, cfg, cache=Cache(enabled=False), input_basis_first=True)
     for k, v in a.to_arrays().items():
-        if k != "timings":
+        if k not in ("timings", "report"):  # both hold times
             np.testing.assert_array_equal(v, b.to_arrays()[k], err_msg=k)
+    assert {k: v for k, v in a.report.items() if k != "time"} == {k: v for k, v in b.report.items() if k != "time"}
