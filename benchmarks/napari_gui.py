@@ -54,13 +54,21 @@ class Heartbeat:
         self._timer.timeout.connect(self._tick)
         self._stop = threading.Event()
         self._watch = threading.Thread(target=self._watchdog, daemon=True)
+        self.collections: list[tuple[float, float, int]] = []  # (start, stop, generation) of gc runs
+        self._gc_start = 0.0
 
     def start(self):
+        import gc
+
+        gc.callbacks.append(self._gc)
         self.last = time.perf_counter()
         self._timer.start()
         self._watch.start()
 
     def stop(self):
+        import gc
+
+        gc.callbacks.remove(self._gc)
         self._timer.stop()
         self._stop.set()
 
@@ -69,9 +77,19 @@ class Heartbeat:
         gap = now - self.last
         self.gaps.append(gap)
         samples, self._samples = self._samples, []
-        if gap > GAP_S and samples:
+        collected = sum(min(now, t1) - max(self.last, t0) for t0, t1, gen in self.collections
+                        if t1 > self.last and t0 < now)
+        if gap > GAP_S and collected > 0.5 * gap:  # the cyclic garbage collector held the GIL
+            self.blockers[len(self.gaps) - 1] = ("garbage collection", f"{1000 * collected:.0f} ms of gc")
+        elif gap > GAP_S and samples:
             self.blockers[len(self.gaps) - 1] = Counter(samples).most_common(1)[0][0]
         self.last = now
+
+    def _gc(self, phase, info):
+        if phase == "start":
+            self._gc_start = time.perf_counter()
+        else:
+            self.collections.append((self._gc_start, time.perf_counter(), info["generation"]))
 
     def _watchdog(self):
         while not self._stop.wait(0.01):
@@ -85,11 +103,13 @@ class Heartbeat:
     def report(self) -> dict:
         g = np.array(self.gaps[1:]) if len(self.gaps) > 1 else np.zeros(1)
         kinds = Counter(k for k, _ in self.blockers.values())
+        gen2 = [t1 - t0 for t0, t1, gen in self.collections if gen == 2]
         return {"ticks": len(g), "max gap ms": 1000 * float(g.max()), "gaps > 100 ms": int(np.sum(g > GAP_S)),
-                **{f"> 100 ms in {k}": kinds.get(k, 0) for k in KINDS}}
+                **{f"> 100 ms in {k}": kinds.get(k, 0) for k in KINDS},
+                "full gc runs": len(gen2), "longest gc ms": round(1000 * max(gen2, default=0.0))}
 
 
-KINDS = ("plugin code", "napari add_layer", "vispy draw", "event loop / GIL")
+KINDS = ("plugin code", "napari add_layer", "vispy draw", "garbage collection", "event loop / GIL")
 
 
 def classify(frame, others) -> tuple[str, str]:
@@ -98,9 +118,9 @@ def classify(frame, others) -> tuple[str, str]:
     When it sits in the event loop or enters a Python slot without progressing, it
     is waiting for the GIL: then ``where`` also names what the worker threads run.
     """
-    stack = traceback.extract_stack(frame)
+    stack = _stack(frame)
     names = " ".join(f.name for f in stack)
-    busy = [[f for f in traceback.extract_stack(o) if "site-packages" in f.filename or "napari_mumatch" in f.filename]
+    busy = [[f for f in _stack(o) if "site-packages" in f.filename or "napari_mumatch" in f.filename]
             for o in others]
     workers = " | ".join(_where(st) for st in busy if st and "mumatch" in " ".join(f.filename for f in st))
     if any(x in names for x in ("paintGL", "on_draw", "_draw_scene")):
@@ -111,6 +131,13 @@ def classify(frame, others) -> tuple[str, str]:
     if ours:
         return "plugin code", _where(ours) + (f"  [worker: {workers}]" if workers else "")
     return "event loop / GIL", _where(stack) + (f"  [worker: {workers}]" if workers else "")
+
+
+def _stack(frame):
+    """The frames from the outermost to ``frame``, without reading source lines: the
+    watchdog holds the GIL while it samples, and linecache lookups made it block the
+    Qt thread it measures."""
+    return list(reversed(traceback.StackSummary.extract(traceback.walk_stack(frame), lookup_lines=False)))
 
 
 def _where(frames) -> str:
