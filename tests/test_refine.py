@@ -130,3 +130,15 @@ def test_assignment_with_rounded_costs_is_within_its_bound():
     assert total(exact) >= total(rounded) >= total(exact) - n * 1e-3 * span
     coarse = rf.assign(score, resolution=0.05)
     assert total(coarse) < total(exact)  # rounding this coarse does lose something: the bound matters
+
+
+def test_nearest_neighbours_on_two_threads_are_the_same_and_exact():
+    from napari_mumatch.engine.refine import _nearest
+
+    rng = np.random.default_rng(4)
+    data, query = rng.normal(size=(3000, 40)), rng.normal(size=(2500, 40))
+    truth = np.argmin(((query[:, None, :] - data[None, :1000, :]) ** 2).sum(-1), axis=1)
+    one, two = _nearest(data, query), _nearest(data, query, threads=2)
+    assert np.array_equal(one, two)
+    # the first 1000 data rows alone: the brute-force answer (float32 may only swap near-ties)
+    assert np.mean(_nearest(data[:1000], query, threads=2) == truth) > 0.999

@@ -115,7 +115,7 @@ class MatchConfig:
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
-                      "with the coupled refinement it lowers accuracy (TEETH mean 6.1 -> 6.7, FAUST 4.1 -> 4.4, "
+                      "with the coupled refinement it lowers accuracy (TEETH mean 6.07 -> 6.64, FAUST 3.09 -> 3.30, "
                       "docs/benchmarks.md) and costs ~0.3 s per pair; turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",

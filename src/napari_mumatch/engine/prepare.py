@@ -253,7 +253,6 @@ def _compute(mesh: Mesh, config: Config, progress=None, input_basis_first: bool 
     desc = descriptors.signatures(evals, evecs, mass, dc.n_hks, dc.n_wks, dc.n_eigen, dc.wks_variance)
     done("descriptors")
 
-
     if not input_basis_first:
         in_evecs, in_mass = basis()
     report = dict(rep)
