@@ -310,7 +310,7 @@ def isosurface(field_: np.ndarray, level: float, spacing=(1.0, 1.0, 1.0)):
     """
     from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
     from vtkmodules.vtkCommonDataModel import vtkImageData
-    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkStaticCleanPolyData
+    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
 
     field_ = np.ascontiguousarray(field_, dtype=np.float32)
     image = vtkImageData()
@@ -323,27 +323,22 @@ def isosurface(field_: np.ndarray, level: float, spacing=(1.0, 1.0, 1.0)):
     fe.ComputeNormalsOff()
     fe.ComputeGradientsOff()
     fe.ComputeScalarsOff()
-    # A level equal to a voxel value puts a vertex on a grid node once per crossed edge:
-    # merge exactly coincident points (in VTK, so the GIL stays free; numpy's unique over
-    # rows held it for ~100 ms per object); triangles that collapse become lines and drop out.
-    clean = vtkStaticCleanPolyData()
-    clean.SetInputConnection(fe.GetOutputPort())
-    clean.ToleranceIsAbsoluteOn()
-    clean.SetAbsoluteTolerance(0.0)
-    clean.Update()
-    out = clean.GetOutput()
-    if out.GetNumberOfPoints() == 0 or out.GetNumberOfPolys() == 0:
+    fe.Update()
+    out = fe.GetOutput()
+    if out.GetNumberOfPoints() == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     verts = vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)[:, ::-1]
     faces = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
+    # a level equal to a voxel value puts a vertex on a grid node, once per crossed edge: merge those
+    verts, inverse = np.unique(verts, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[faces]
     tri = verts[faces]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    keep = area2 > 1e-12 * max(float(np.max(area2)), 1e-300)
-    if not keep.all():
-        faces = faces[keep]
-    used = np.bincount(faces.ravel(), minlength=len(verts)) > 0
-    if not used.all():  # drop vertices only zero-area triangles (or lines) used
-        remap = np.cumsum(used) - 1
+    faces = faces[area2 > 1e-12 * max(float(np.max(area2)), 1e-300)]
+    used = np.unique(faces)
+    if len(used) < len(verts):  # drop vertices only zero-area triangles used
+        remap = np.full(len(verts), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
         verts, faces = verts[used], remap[faces]
     return np.ascontiguousarray(verts), np.ascontiguousarray(faces)
 
