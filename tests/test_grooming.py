@@ -8,7 +8,7 @@ import pytest
 from napari_mumatch.engine import samples
 from napari_mumatch.engine.errors import CancelledError, VolumeError
 from napari_mumatch.engine.grooming import TABLE_COLUMNS, groom_label, groom_labels, objects_table
-from napari_mumatch.engine.mesh import Mesh, connected_components, enclosed_volume, face_areas, is_edge_manifold
+from napari_mumatch.engine.mesh import connected_components, enclosed_volume, face_areas, is_edge_manifold
 from napari_mumatch.engine.repair import is_closed
 from napari_mumatch.engine.volumes import read_volume, write_volume_tiff
 
@@ -233,22 +233,3 @@ def test_validity_check_that_decides_whether_pymeshfix_runs():
     assert not _is_valid_closed(Mesh(m.vertices, m.faces[1:]))  # a hole
     assert not _is_valid_closed(Mesh(m.vertices, np.r_[m.faces, m.faces[:1]]))  # non-manifold edge
     assert not _is_valid_closed(samples.disc_mesh())  # open
-
-
-@pytest.mark.parametrize("level", [0.0, 0.25])
-def test_isosurface_lies_on_the_level_set_in_physical_zyx(level):
-    """A sphere's distance field contoured with anisotropic spacing: every vertex at the
-    analytic radius, the surface closed and in (z, y, x) order; level 0.0 hits grid nodes
-    exactly (coincident vertices must be merged)."""
-    from napari_mumatch.engine.grooming import isosurface
-
-    spacing = np.array([2.0, 0.5, 0.8])
-    centre = np.array([30.0, 11.0, 13.0])
-    grid = np.stack(np.meshgrid(*[np.arange(n) * s for n, s in zip((31, 45, 33), spacing)], indexing="ij"), -1)
-    field = 9.0 - np.linalg.norm(grid - centre, axis=-1)  # level r: radius 9 - r
-    v, f = isosurface(field, level, spacing)
-    r = np.linalg.norm(v - centre, axis=1)
-    assert np.abs(r - (9.0 - level)).max() < 0.05 * (9.0 - level)
-    assert is_closed(Mesh(v, f)) and is_edge_manifold(f) and len(np.unique(connected_components(len(v), f))) == 1
-    assert np.all(face_areas(v, f) > 0)
-    np.testing.assert_allclose(v.mean(axis=0), centre, atol=0.05)

@@ -34,8 +34,7 @@ PROGRESS_INTERVAL_MS = 100  # at most one progress-bar / status update per inter
 # Modules the workers use, imported lazily by the engine. Imported by a worker thread they hold
 # the GIL while their extension libraries load (vtk through pyvista: seconds), which froze the Qt
 # thread mid-run (benchmarks/napari_gui.py); so the widgets import them when they are created.
-GROOM_MODULES = ("napari_mumatch.engine.grooming", "napari_mumatch.engine.resample",
-                 "vtkmodules.vtkFiltersCore", "vtkmodules.vtkCommonDataModel", "vtkmodules.util.numpy_support",
+GROOM_MODULES = ("napari_mumatch.engine.grooming", "napari_mumatch.engine.resample", "skimage.measure",
                  "pymeshfix", "igl", "pyvista", "pyacvd")
 MATCH_MODULES = ("napari_mumatch.engine.cache", "napari_mumatch.engine.prepare", "napari_mumatch.engine.match",
                  "napari_mumatch.engine.collection", "napari_mumatch.engine.procrustes", "robust_laplacian",

@@ -2,8 +2,8 @@
 
 For each label: crop to its bounding box plus a margin (zero padded, so
 objects cut by the volume border still close), optionally smooth the binary
-mask, extract the surface with marching cubes (VTK's flying edges, see
-:func:`isosurface`) using the voxel ``spacing``, keep the largest connected component, clean it with
+mask, extract the surface with marching cubes (scikit-image, Lewiner) using the
+voxel ``spacing``, keep the largest connected component, clean it with
 pymeshfix (only if it is not already a closed manifold: see
 :func:`_is_valid_closed`) and orient it outward.
 
@@ -38,6 +38,7 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 from scipy import ndimage as ndi
+from skimage.measure import marching_cubes
 
 from .errors import CancelledError, MeshError, VolumeError
 from .mesh import Mesh, enclosed_volume, largest_component, surface_area
@@ -176,7 +177,7 @@ def groom_label(labels: np.ndarray, label: int, spacing=(1.0, 1.0, 1.0), bbox=No
     )
     if not 0.0 < level < float(field_.max()):
         return too_small
-    verts, faces = isosurface(field_, level, spacing)
+    verts, faces, _, _ = marching_cubes(field_, level, spacing=spacing, allow_degenerate=False)
     timings["marching_cubes"] = time.perf_counter() - t0
     if len(verts) < need:
         too_small.message = (f"label {label} ({n_vox} voxels) gives {len(verts)} surface vertices, fewer than {need}; "
@@ -295,52 +296,6 @@ def _bbox_of(labels: np.ndarray, label: int):
     if len(idx[0]) == 0:
         return None
     return tuple(slice(int(i.min()), int(i.max()) + 1) for i in idx)
-
-
-def isosurface(field_: np.ndarray, level: float, spacing=(1.0, 1.0, 1.0)):
-    """Marching-cubes surface of ``field_`` at ``level``: ``(vertices, faces)`` in physical units.
-
-    VTK's flying edges (``vtkFlyingEdges3D``, via pyvista's VTK) instead of
-    scikit-image's Lewiner marching cubes: both give the same kind of surface (one
-    vertex per crossed grid edge, linear interpolation), but VTK runs ~2.5x faster
-    and releases the GIL, so extracting surfaces in a worker thread no longer
-    freezes napari's Qt thread (scikit-image holds it for ~140 ms per 160^3 crop,
-    ``docs/benchmarks.md``). Vertices at the same position (a level equal to a
-    voxel value) are merged and the zero-area triangles this leaves are dropped.
-    """
-    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
-    from vtkmodules.vtkCommonDataModel import vtkImageData
-    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
-
-    field_ = np.ascontiguousarray(field_, dtype=np.float32)
-    image = vtkImageData()
-    image.SetDimensions(*field_.shape[::-1])  # VTK's x is the array's last (fastest) axis
-    image.SetSpacing(*[float(x) for x in spacing][::-1])
-    image.GetPointData().SetScalars(numpy_to_vtk(field_.ravel(), deep=True))
-    fe = vtkFlyingEdges3D()
-    fe.SetInputData(image)
-    fe.SetValue(0, float(level))
-    fe.ComputeNormalsOff()
-    fe.ComputeGradientsOff()
-    fe.ComputeScalarsOff()
-    fe.Update()
-    out = fe.GetOutput()
-    if out.GetNumberOfPoints() == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    verts = vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)[:, ::-1]
-    faces = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).astype(np.int64).reshape(-1, 3)
-    # a level equal to a voxel value puts a vertex on a grid node, once per crossed edge: merge those
-    verts, inverse = np.unique(verts, axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[faces]
-    tri = verts[faces]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    faces = faces[area2 > 1e-12 * max(float(np.max(area2)), 1e-300)]
-    used = np.unique(faces)
-    if len(used) < len(verts):  # drop vertices only zero-area triangles used
-        remap = np.full(len(verts), -1, dtype=np.int64)
-        remap[used] = np.arange(len(used))
-        verts, faces = verts[used], remap[faces]
-    return np.ascontiguousarray(verts), np.ascontiguousarray(faces)
 
 
 def _volume_preserving_level(field_: np.ndarray, n_inside: int, min_gap: float = 1e-4) -> float:
