@@ -324,7 +324,7 @@ def extrinsic_residual(p2p_21, vertices1, vertices2, reflected: bool) -> float:
     return float(np.sqrt(((x @ R.T - y) ** 2).sum(axis=1).mean()))
 
 
-def _choose_hand(best: dict, residuals: dict, source, target, mc):
+def _choose_hand(best: dict, residuals: dict, source, target, mc, cands=()):
     """Pick the direct or the mirror-image map.
 
     Two extrinsic fits are compared, as ratios mirror / direct: the rigid alignments of
@@ -336,18 +336,33 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc):
     a near-symmetric body matched left to right fits a reflection as well as the right
     map fits a rotation, hence the margin and the default to the direct map.
 
+    A map from the coupled refinement is itself an extrinsic fit (non-rigid ICP), so its
+    residual is biased in favour of its own hand. The mirror map must therefore also win
+    when each hand is represented by its best map *not* from the coupled refinement
+    (``cands``); on the benchmarks this changes one decision, FAUST 086->088, whose
+    coupled mirror map fitted 3.6x better than the direct spectral map and was wrong.
+
     Designed on per-hand candidate dumps of the TEETH and FAUST benchmark pairs; measured
-    with benchmarks/correspondence.py: 1 flipped FAUST pair of 45 (10 when distortion took
-    part), one TEETH pair of 54 with the wrong hand.
+    with benchmarks/correspondence.py.
     """
     if len(best) == 1:
         return next(iter(best.values()))
     direct, mirror = best[False], best[True]
-    ratio = (extrinsic_residual(mirror[3], target.vertices, source.vertices, True)
-             / max(extrinsic_residual(direct[3], target.vertices, source.vertices, False), 1e-12))
-    if len(residuals) == 2:
-        ratio *= residuals[True] / max(residuals[False], 1e-12)
-    return mirror if ratio < mc.reflection_margin else direct
+
+    def ratio(d, m):
+        r = (extrinsic_residual(m[3], target.vertices, source.vertices, True)
+             / max(extrinsic_residual(d[3], target.vertices, source.vertices, False), 1e-12))
+        return r * residuals[True] / max(residuals[False], 1e-12) if len(residuals) == 2 else r
+
+    if ratio(direct, mirror) >= mc.reflection_margin:
+        return direct
+    intrinsic = {}
+    for c in cands:
+        if not c[0].endswith("+coupled") and (c[1] not in intrinsic or c[4] < intrinsic[c[1]][4]):
+            intrinsic[c[1]] = c
+    if len(intrinsic) == 2 and ratio(intrinsic[False], intrinsic[True]) >= mc.reflection_margin:
+        return direct
+    return mirror
 
 
 def _check_memory(source, target, mc, config):
@@ -382,7 +397,7 @@ def _match(source, target, config, descriptors, warn):
         if c[1] not in best or c[4] < best[c[1]][4]:
             best[c[1]] = c
     scores = {c[0]: float(c[4]) for c in cands}
-    chosen = _choose_hand(best, residuals, source, target, mc)
+    chosen = _choose_hand(best, residuals, source, target, mc, cands)
     chosen_name, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
