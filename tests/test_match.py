@@ -220,3 +220,33 @@ def test_threads_do_not_change_the_result(cfg, monkeypatch):
     assert match_threads(cfg.replace("match", threads=3).match) == 3
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # batch workers: one thread each
     assert match_threads(cfg.match) == 1
+
+
+def test_hand_decision_does_not_trust_a_coupled_fit_alone():
+    """A coupled map is an extrinsic fit: its hand must also win among the maps not from it."""
+    from types import SimpleNamespace
+
+    from napari_mumatch.engine.match import _choose_hand
+
+    v, _ = icosphere(3)
+    v = v * [1.6, 1.0, 0.7]  # mirror-symmetric about x = 0
+    shape = SimpleNamespace(vertices=v)
+    rng = np.random.default_rng(0)
+    ident = np.arange(len(v))
+    mirror = cKDTree(v).query(v * [-1.0, 1.0, 1.0])[1]  # fits a reflection exactly
+
+    def noisy(p, frac):
+        q = p.copy()
+        idx = rng.choice(len(v), int(frac * len(v)), replace=False)
+        q[idx] = rng.integers(0, len(v), len(idx))
+        return q
+
+    direct = ("spectral-direct", False, None, noisy(ident, 0.05), 0.1)
+    coupled_mirror = ("rigid-mirror+coupled", True, None, mirror, 0.09)
+    best = {False: direct, True: coupled_mirror}
+    mc = Config().match
+    bad_mirror = ("rigid-mirror", True, None, noisy(mirror, 0.3), 0.2)
+    assert _choose_hand(best, {}, shape, shape, mc, [direct, coupled_mirror, bad_mirror]) is direct
+    good_mirror = ("rigid-mirror", True, None, noisy(mirror, 0.01), 0.2)
+    assert _choose_hand(best, {}, shape, shape, mc, [direct, coupled_mirror, good_mirror]) is coupled_mirror
+    assert _choose_hand(best, {}, shape, shape, mc) is coupled_mirror  # without the pool: the fits alone
