@@ -115,7 +115,7 @@ class MatchConfig:
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
-                      "with the coupled refinement it lowers accuracy (TEETH mean 6.07 -> 6.64, FAUST 3.09 -> 3.30, "
+                      "with the coupled refinement it lowers accuracy (TEETH mean 6.07 -> 6.64, FAUST 2.33 -> 2.56, "
                       "docs/benchmarks.md) and costs ~0.3 s per pair; turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
@@ -131,7 +131,7 @@ class MatchConfig:
     input_refine_coupled: str = param(
         "never", "Input refinement of maps that come from the coupled refinement: never (they are extrinsic fits, "
         "and the intrinsic refinement moved them away from the TEETH landmarks: mean 6.07 -> 6.26), gated (kept "
-        "when it does not raise the distortion), always (FAUST mean 3.09 -> 2.92; docs/benchmarks.md).",
+        "when it does not raise the distortion), always (FAUST mean 2.33 -> 2.16; docs/benchmarks.md).",
         choices=("always", "gated", "never"))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
