@@ -56,7 +56,13 @@ def input_basis(vertices, faces, k: int):
     L, mass, _ = spectral.laplacian(vertices[used], remap[faces], "auto")
     if not (np.isfinite(mass).all() and (mass > 0).all()):
         raise MeshError("the input mesh has vertices of zero area; its eigenbasis is not defined.")
-    _, ev = spectral.eigenpairs(L, mass, min(k, len(used) - 2))
+    from .geodesics import _factorize
+
+    k = min(k, len(used) - 2)
+    try:  # a sparse Cholesky for the shift-invert solves: 0.20 s instead of 0.28 s at 5000 vertices
+        _, ev = spectral.eigenpairs(L, mass, k, factorize=_factorize)
+    except MeshError:  # not positive definite for Cholesky: ARPACK's own SuperLU
+        _, ev = spectral.eigenpairs(L, mass, k)
     evecs = np.zeros((len(vertices), ev.shape[1]))
     evecs[used] = ev
     m = np.zeros(len(vertices))

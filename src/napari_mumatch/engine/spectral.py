@@ -54,12 +54,14 @@ def laplacian(vertices: np.ndarray, faces: np.ndarray, method: str = "auto") -> 
     return sp.csc_matrix(L), np.asarray(M.diagonal()).ravel(), "robust"
 
 
-def eigenpairs(L: sp.spmatrix, mass: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def eigenpairs(L: sp.spmatrix, mass: np.ndarray, k: int, factorize=None) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest generalized eigenpairs of ``L phi = lambda diag(mass) phi``.
 
     Eigenvectors are orthonormal for the mass inner product (``phi.T @ (mass * phi) = I``),
     sorted by eigenvalue, with the first one positive and every other one signed
     so that its mass-weighted third moment is positive (a deterministic choice).
+    ``factorize(A)``, optional, returns a solver for the shift-invert operator (e.g.
+    a sparse Cholesky, :func:`.geodesics._factorize`) instead of ARPACK's SuperLU.
 
     Returns
     -------
@@ -76,8 +78,12 @@ def eigenpairs(L: sp.spmatrix, mass: np.ndarray, k: int) -> tuple[np.ndarray, np
     # One BLAS thread: ARPACK's many small dense updates run ~8x slower with OpenBLAS threads.
     from threadpoolctl import threadpool_limits
 
+    opinv = None
+    if factorize is not None:
+        solve = factorize(sp.csc_matrix(L - sigma * M))
+        opinv = sla.LinearOperator((n, n), matvec=lambda x: solve(np.reshape(x, (n, 1))).ravel(), dtype=np.float64)
     with threadpool_limits(1, user_api="blas"):
-        evals, evecs = sla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0, tol=1e-10)
+        evals, evecs = sla.eigsh(L, k=k, M=M, sigma=sigma, which="LM", v0=v0, tol=1e-10, OPinv=opinv)
     order = np.argsort(evals)
     evals, evecs = evals[order], evecs[:, order]
     evals[0] = max(evals[0], 0.0)
