@@ -12,9 +12,12 @@ it in two ways:
    ``match.k_max``, started from the lifted map. Kept only when it does not raise
    the map's geodesic distortion, measured on the resampled meshes (whose dense
    geodesics exist): on near-isometric pairs (FAUST) it repairs partly wrong
-   regions and sharpens the map, on non-isometric ones (teeth of different
-   families) it can undo the extrinsically coupled refinement, and the distortion
-   tells the two apart.
+   regions and sharpens the map; on non-isometric ones (teeth of different
+   families) a restart can land elsewhere (TEETH S09->b01: 7 -> 56), and the
+   distortion rejects that. Maps that come from the extrinsically coupled
+   refinement are not refined at all by default (``match.input_refine_coupled``,
+   see :func:`.match.match`): there the distortion could not tell a better map from
+   a worse one.
 2. **A local spectral polish**: each source vertex moves to the target vertex,
    among the ``match.input_refine_neighbours`` nearest in space to its current
    image, whose spectral embedding (the functional map of the current map, size
