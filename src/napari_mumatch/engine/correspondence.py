@@ -46,7 +46,8 @@ class Correspondence:
         True when ``p2p`` is a permutation (after the product manifold filter).
     input_refined : dict
         Which steps of the refinement at the files' resolution were kept
-        (``{"zoomout": bool, "polish": bool}``; empty when it did not run).
+        (``{"zoomout": bool, "polish": bool}``, plus ``"gate": [before, after]`` distortions
+        when it was gated; empty when it did not run).
     """
 
     source_name: str

@@ -129,6 +129,10 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
         The distortion of a map between the resampled meshes (source -> target).
     threads : int
         Threads for the nearest-neighbour searches (results do not depend on it).
+    gate : bool
+        Keep the whole refinement only when it does not raise the distortion of the
+        lifted map (``match.input_refine_coupled: gated``); the dict then also holds
+        ``"gate": [before, after]``.
 
     Returns
     -------
@@ -150,6 +154,10 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
         result[used2] = used1[p2p_used]
         return result
 
+    def distortion_of(p2p_used):
+        return float(distortion(to_resampled(full(p2p_used), source.provenance, target.provenance)))
+
+    lifted = distortion_of(current) if mc.input_zoomout or gate else None
     if mc.input_zoomout:
         C = rf.fmap_from_pointmap(current, e1[:, :k0], e2[:, :k0], m2)
         sub = None
@@ -157,17 +165,13 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
             sub = (_samples(target, used1, mc.input_zoomout_samples), _samples(source, used2, mc.input_zoomout_samples))
         _, zoomed = rf.zoomout(C, e1, e2, m2, k_max, mc.input_zoomout_step, subsample=sub, return_all=True,
                                threads=threads)
-        before = distortion(to_resampled(full(current), source.provenance, target.provenance))
-        after = distortion(to_resampled(full(zoomed), source.provenance, target.provenance))
-        if after <= before:
+        if distortion_of(zoomed) <= lifted:
             current, info["zoomout"] = zoomed, True
     if mc.input_refine_neighbours > 1:
         current = local_polish(current, v1, e1, e2, m2, k_max, mc.input_refine_neighbours)
         info["polish"] = True
     if gate:
-        before = distortion(to_resampled(out, source.provenance, target.provenance))
-        after = distortion(to_resampled(full(current), source.provenance, target.provenance))
-        info["gate"] = [float(before), float(after)]
-        if after > before:
+        info["gate"] = [lifted, distortion_of(current)]
+        if info["gate"][1] > lifted:
             return out, {"zoomout": False, "polish": False, "gate": info["gate"]}
     return full(current), info
