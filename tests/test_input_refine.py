@@ -108,3 +108,19 @@ def test_unused_vertices_are_left_out(cfg, isometric_pair):
     assert refined.input_map[-1] == lifted[-1]
     assert not np.any(refined.input_map[:-1] == tgt.n_vertices)
     assert _error(tgt, refined.input_map[:-1], truth).mean() < 0.6 * _error(tgt, lifted[:-1], truth).mean()
+
+
+def test_coupled_refinement_at_input_resolution_removes_the_quantisation(cfg, isometric_pair):
+    """Maps from the coupled refinement are refined by its own last stage at the files' resolution."""
+    from napari_mumatch.engine.input_refine import coupled_input_map
+
+    src, tgt, truth = isometric_pair
+    stray = np.array([[0.0, 0.0, 0.0]])  # a vertex no face uses keeps its lifted image
+    src2 = Mesh(np.vstack([src.vertices, stray]), src.faces, name="source")
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src2, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    lifted = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
+    out = coupled_input_map(lifted, ps, pt, cfg.match, reflected=False)
+    e0, e1 = _error(tgt, lifted[:-1], truth).mean(), _error(tgt, out[:-1], truth).mean()
+    assert out[-1] == lifted[-1]
+    assert e1 < 0.6 * e0, (e0, e1)

@@ -129,10 +129,12 @@ class MatchConfig:
                                "(engine/input_refine.py; files up to spectral.input_max_vertices): removes the "
                                "quantisation to N resampled vertices.")
     input_refine_coupled: str = param(
-        "never", "Input refinement of maps that come from the coupled refinement: never (they are extrinsic fits, "
-        "and the intrinsic refinement moved them away from the TEETH landmarks: mean 6.07 -> 6.26), gated (kept "
-        "when it does not raise the distortion), always (FAUST mean 2.33 -> 2.16; docs/benchmarks.md).",
-        choices=("always", "gated", "never"))
+        "coupled", "Input refinement of maps that come from the coupled refinement: coupled (its last stage run again "
+        "at the files' resolution, which keeps the extrinsic fit: TEETH mean 6.07 -> 6.01, FAUST 2.33 -> 2.28), never "
+        "(kept as lifted), gated (the intrinsic refinement, kept when it does not raise the distortion), always (the "
+        "intrinsic refinement: FAUST 2.16 but TEETH 6.26, as it moves these fits away from the landmarks; "
+        "docs/benchmarks.md).",
+        choices=("always", "coupled", "gated", "never"))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
     input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",

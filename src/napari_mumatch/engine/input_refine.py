@@ -14,15 +14,18 @@ it in two ways:
    geodesics exist): on near-isometric pairs (FAUST) it repairs partly wrong
    regions and sharpens the map; on non-isometric ones (teeth of different
    families) a restart can land elsewhere (TEETH S09->b01: 7 -> 56), and the
-   distortion rejects that. Maps that come from the extrinsically coupled
-   refinement are not refined at all by default (``match.input_refine_coupled``,
-   see :func:`.match.match`): there the distortion could not tell a better map from
-   a worse one.
+   distortion rejects that.
 2. **A local spectral polish**: each source vertex moves to the target vertex,
    among the ``match.input_refine_neighbours`` nearest in space to its current
    image, whose spectral embedding (the functional map of the current map, size
    ``k_max``) is closest. A few iterations; it cannot move a point far, so it is
    always applied.
+
+Maps that come from the extrinsically coupled refinement get neither step by
+default (``match.input_refine_coupled``, see :func:`.match.match`): both moved
+these fits away from the TEETH landmarks, and the distortion could not tell a
+better map from a worse one. :func:`coupled_input_map` runs the last stage of the
+coupled refinement again at the files' resolution instead.
 
 pyFM matches at full resolution and has no notion of a resampled proxy, so there
 is no library routine for this transfer; it is a few lines over
@@ -138,16 +141,13 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
     -------
     input_map : int array, and a dict saying which steps were kept.
     """
-    used1, used2 = np.flatnonzero(target.input_mass > 0), np.flatnonzero(source.input_mass > 0)
+    used1, used2, v1, current = _used_current(input_map, source, target)
     e1, e2 = target.input_evecs[used1], source.input_evecs[used2]
     m2 = source.input_mass[used2]
-    v1 = np.asarray(target.input_vertices)[used1]
     k_max = min(mc.k_max, e1.shape[1], e2.shape[1])
     k0 = max(2, min(mc.k, k_max // 2))
     info = {"zoomout": False, "polish": False}
     out = np.array(input_map, dtype=np.int64)
-    # the lifted images as positions in used1 (an image on an unused vertex: the nearest used one)
-    current = cKDTree(v1).query(np.asarray(target.input_vertices)[out[used2]])[1]
 
     def full(p2p_used):
         result = out.copy()
@@ -175,3 +175,33 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
         if info["gate"][1] > lifted:
             return out, {"zoomout": False, "polish": False, "gate": info["gate"]}
     return full(current), info
+
+
+def _used_current(input_map, source, target):
+    """The used vertices of both files and the lifted images as positions among the target's
+    used ones (an image on an unused vertex: the nearest used one)."""
+    used1, used2 = np.flatnonzero(target.input_mass > 0), np.flatnonzero(source.input_mass > 0)
+    v1 = np.asarray(target.input_vertices)[used1]
+    current = cKDTree(v1).query(np.asarray(target.input_vertices)[np.asarray(input_map)[used2]])[1]
+    return used1, used2, v1, current
+
+
+def coupled_input_map(input_map, source, target, mc, reflected: bool, iterations: int = 2):
+    """The last stage of the coupled refinement (:func:`.nonrigid.coupled_refine`) run again at
+    the files' resolution, for maps that come from it (``match.input_refine_coupled: coupled``).
+
+    It removes the quantisation to the resampled vertices but keeps the map an extrinsic fit,
+    where an intrinsic refinement would pull it towards the intrinsic optimum (on teeth of
+    different families, the wrong map). Same parameters as the coupled refinement of the match;
+    vertices no face uses keep their lifted images.
+    """
+    from .nonrigid import DEFORM_SIZES, coupled_refine
+
+    used1, used2, v1, current = _used_current(input_map, source, target)
+    e1, e2 = target.input_evecs[used1], source.input_evecs[used2]
+    q = coupled_refine(current, v1, np.asarray(source.input_vertices)[used2], e1, e2, target.input_mass[used1],
+                       source.input_mass[used2], reflected, deform_sizes=DEFORM_SIZES[-1:], iterations=iterations,
+                       spectral_weight=mc.coupled_spectral_weight, k=min(mc.k, e1.shape[1]))
+    out = np.array(input_map, dtype=np.int64)
+    out[used2] = used1[q]
+    return out

@@ -28,7 +28,7 @@ from . import refine as rf
 from .config import Config
 from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
-from .input_refine import refine_input_map
+from .input_refine import coupled_input_map, refine_input_map
 from .mesh import boundary_edges
 from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
@@ -417,15 +417,18 @@ def _match(source, target, config, descriptors, warn):
     input_map = input_resolution_map(p2p, source.provenance, target.provenance, target.vertices,
                                      target.input_vertices)
     refined = {}
-    # an extrinsically coupled map is kept as it is: the intrinsic refinements pull it back
+    # an extrinsically coupled map is not refined intrinsically by default: that pulls it back
     # towards the intrinsic optimum, which on non-isometric pairs is the wrong map
     coupled = chosen_name.endswith("+coupled")
-    skip = coupled and mc.input_refine_coupled == "never"
-    if mc.input_refine and not skip and source.input_evecs is not None and target.input_evecs is not None:
+    mode = mc.input_refine_coupled if coupled else "always"
+    if mc.input_refine and mode != "never" and source.input_evecs is not None and target.input_evecs is not None:
         t0 = time.perf_counter()
-        input_map, refined = refine_input_map(input_map, source, target, mc, lambda q: _distortion(q, target, source, mc),
-                                              threads=match_threads(mc),
-                                              gate=coupled and mc.input_refine_coupled == "gated")
+        if mode == "coupled":
+            input_map, refined = coupled_input_map(input_map, source, target, mc, reflected), {"coupled": True}
+        else:
+            input_map, refined = refine_input_map(input_map, source, target, mc,
+                                                  lambda q: _distortion(q, target, source, mc),
+                                                  threads=match_threads(mc), gate=mode == "gated")
         timings["input_refine"] = time.perf_counter() - t0
     timings["wall"] = time.perf_counter() - wall
     return Correspondence(

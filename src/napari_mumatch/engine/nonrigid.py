@@ -22,6 +22,8 @@ from scipy.spatial import cKDTree
 
 from .rigid import _procrustes
 
+DEFORM_SIZES = (4, 8, 16, 32)  # eigenfunctions spanning the displacement field, per stage
+
 
 def _similarity(x, y, reflect: bool):
     """``x`` moved by the best similarity transform (handedness fixed) onto ``y``."""
@@ -32,7 +34,7 @@ def _similarity(x, y, reflect: bool):
 
 
 def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, reflect: bool = False,
-                   deform_sizes=(4, 8, 16, 32), iterations: int = 2, spectral_weight: float = 0.01,
+                   deform_sizes=DEFORM_SIZES, iterations: int = 2, spectral_weight: float = 0.01,
                    k: int | None = None, n_candidates: int = 16):
     """Refine ``p2p_21`` (shape 2 -> shape 1) by spectral-basis non-rigid ICP.
 
