@@ -237,6 +237,12 @@ def main():
         cfgs["ours, with the filter (--pmf)"] = cfg.replace("match", pmf=True)
         cfgs["ours, map lifted without the input refinement"] = cfg.replace("match", input_refine=False)
         cfgs["ours, input refinement: local polish only"] = cfg.replace("match", input_zoomout=False)
+        cfgs["ours, one spectral start per hand (k_second 0, finish_starts 1)"] = cfg.replace(
+            "match", k_second=0, finish_starts=1)
+        cfgs["ours, coupled maps kept as lifted (input_refine_coupled never, no pose rule)"] = cfg.replace(
+            "match", input_refine_coupled="never", input_refine_pose_residual=1e9)
+        cfgs["ours, no pose rule (input_refine_pose_residual off)"] = cfg.replace(
+            "match", input_refine_pose_residual=1e9)
         cfgs["ours, input refinement of coupled maps: always"] = cfg.replace("match", input_refine_coupled="always")
         cfgs["ours, input refinement of coupled maps: gated"] = cfg.replace("match", input_refine_coupled="gated")
         cfgs["ours, no descriptor commutativity (w_dcomm 0)"] = cfg.replace("match", w_dcomm=0.0)

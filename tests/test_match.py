@@ -250,3 +250,41 @@ def test_hand_decision_does_not_trust_a_coupled_fit_alone():
     good_mirror = ("rigid-mirror", True, None, noisy(mirror, 0.01), 0.2)
     assert _choose_hand(best, {}, shape, shape, mc, [direct, coupled_mirror, good_mirror]) is coupled_mirror
     assert _choose_hand(best, {}, shape, shape, mc) is coupled_mirror  # without the pool: the fits alone
+
+
+def test_best_per_hand_keeps_the_lowest_distortions_in_order():
+    from napari_mumatch.engine.match import _best_per_hand
+
+    cands = [("a", False, None, None, 0.3), ("b", True, None, None, 0.2), ("c", False, None, None, 0.1),
+             ("d", True, None, None, 0.4), ("e", False, None, None, 0.2)]
+    assert [c[0] for c in _best_per_hand(cands)] == ["b", "c"]
+    assert [c[0] for c in _best_per_hand(cands, 2)] == ["b", "c", "d", "e"]
+
+
+def test_finishing_more_starts_never_raises_the_distortion(cfg):
+    """Carrying the two best starts of the screening to k_max keeps the better one there."""
+    src, tgt, truth, _ = _pair()
+    cache = Cache(enabled=False)
+    c = cfg.replace("match", k=16, k_second=24, coupled=False, input_refine=False, reflection="never")
+    ps, pt = prepare(src, c, cache=cache), prepare(tgt, c, cache=cache)
+    one, two = (match(ps, pt, c.replace("match", finish_starts=n)) for n in (1, 2))
+    assert any(name.endswith("-k24") for name in one.reflection_scores)  # the second size is a start
+    assert two.distortion <= one.distortion
+    assert _error(tgt, two.input_map, truth).mean() < 0.05
+
+
+def test_pose_rule_refines_badly_fitting_coupled_maps_intrinsically():
+    from types import SimpleNamespace
+
+    from napari_mumatch.engine.match import _input_refine_mode
+
+    v, _ = icosphere(3)
+    shape = SimpleNamespace(vertices=v * [1.6, 1.0, 0.7])
+    ident = np.arange(len(v))
+    scrambled = np.random.default_rng(0).permutation(len(v))  # fits no similarity transform
+    mc = Config().match
+    assert _input_refine_mode("rigid-direct", scrambled, shape, shape, False, mc) == "always"
+    assert _input_refine_mode("rigid-direct+coupled", ident, shape, shape, False, mc) == mc.input_refine_coupled
+    assert _input_refine_mode("rigid-direct+coupled", scrambled, shape, shape, False, mc) == "always"
+    never = Config().replace("match", input_refine_coupled="never", input_refine_pose_residual=1e9).match
+    assert _input_refine_mode("rigid-direct+coupled", scrambled, shape, shape, False, never) == "never"

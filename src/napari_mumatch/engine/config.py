@@ -92,6 +92,13 @@ class MatchConfig:
 
     k: int = param(30, "Size k of the initial functional map of eq. 5. The paper uses 8 with the kernel refinement; "
                    "30 without it is as accurate on TEETH and better on FAUST (docs/benchmarks.md). Capped at k_max / 2.", (2, 100))
+    k_second: int = param(40, "Size of a second initial functional map of eq. 5, solved beside k for each hand "
+                          "(0 = none); every start is refined and the lowest distortion wins. Eq. 5's answer on "
+                          "near-symmetric bodies depends on k (FAUST 082->087: 9.3 from k = 30 alone, 2.5 with this "
+                          "start; FAUST mean 2.28 -> 2.02, TEETH unchanged; docs/benchmarks.md). Capped at k_max / 2.",
+                          (0, 100))
+    finish_starts: int = param(2, "Starts of each hand carried from the screening size (40) to k_max; the lowest "
+                               "distortion there wins (the order at 40 is not always the order at k_max).", (1, 10))
     k_max: int = param(100, "Final size of the functional map after ZoomOut (<= spectral.n_eigen).", (4, 500))
     zoomout_step: int = param(1, "ZoomOut increment of the basis size per iteration.", (1, 50))
     w_desc: float = param(1.0, "Weight of descriptor preservation in eq. 5.", (0.0, None))
@@ -135,6 +142,11 @@ class MatchConfig:
         "intrinsic refinement: FAUST 2.16 but TEETH 6.26, as it moves these fits away from the landmarks; "
         "docs/benchmarks.md).",
         choices=("always", "coupled", "gated", "never"))
+    input_refine_pose_residual: float = param(
+        0.28, "A map from the coupled refinement whose best similarity fit leaves an RMS residual above this "
+        "(relative to the shapes' RMS radius) gets the intrinsic input refinement instead: the two shapes then differ "
+        "by a pose, which the intrinsic refinement handles (FAUST bodies: 0.29-0.31; mean 2.02 -> 1.91), rather than "
+        "by a change of shape (TEETH: at most 0.25). 0 = always, a large value = never.", (0.0, None))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
     input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",

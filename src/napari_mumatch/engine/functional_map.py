@@ -19,6 +19,7 @@ Contents
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 
 from .errors import MumatchError
@@ -211,25 +212,42 @@ def multiplication_operators(desc, evecs, mass, k, n_max=20):
 
 def _solve_full(a, b, scale, pen, terms):
     """Normal equations in ``vec(C)`` (row-major) of the quadratic energy with
-    operator-commutativity terms ``(weight, ops1, ops2)``: ``w/n sum ||C X - Y C||^2``."""
+    operator-commutativity terms ``(weight, ops1, ops2)``: ``w/n sum ||C X - Y C||^2``.
+
+    With ``L = I (x) P - Q (x) I`` (``P = X^T``, ``Q = Y``; row-major ``vec(C X) = (I (x) X^T) c``,
+    ``vec(Y C) = (Y (x) I) c``), ``L^T L = I (x) P^T P + Q^T Q (x) I - (M + M^T)`` with
+    ``M = Q (x) P^T``. Summed over the operators this is k^4 work per operator instead of
+    the k^6 of forming ``L^T L``; the two Kronecker products with the identity are added
+    to the diagonal blocks in place, and the system is symmetric positive definite, so a
+    Cholesky factorisation solves it (k = 40: 0.15 -> 0.07 s).
+    """
     k = a.shape[0]
-    eye = np.eye(k)
-    # Row-major vec: vec(C X) = (I kron X^T) c and vec(Y C) = (Y kron I) c.
-    hess = scale * np.kron(eye, a @ a.T) + np.diag(pen.ravel())
+    pp, qq = scale * (a @ a.T), np.zeros((k, k))
+    flat1, flat2 = [], []
     for weight, ops1, ops2 in terms:
-        norm = sum(np.sum(o * o) for o in ops1)  # scale-free weights
-        # With L = I (x) P - Q (x) I (P = X^T, Q = Y), L^T L = I (x) P^T P + Q^T Q (x) I - (M + M^T)
-        # where M = Q (x) P^T: summed over the operators, this is k^4 work per operator
-        # instead of the k^6 of forming L^T L (0.25 s -> 0.02 s at k = 30).
-        pp = sum(o1 @ o1.T for o1 in ops1)
-        qq = sum(o2.T @ o2 for o2 in ops2)
-        # sum_j kron(Y_j, X_j) as one product of the flattened operators (BLAS), reordered
-        o1s, o2s = np.asarray(ops1), np.asarray(ops2)
-        cross = (o2s.reshape(len(o2s), -1).T @ o1s.reshape(len(o1s), -1)).reshape(k, k, k, k)
-        cross = cross.transpose(0, 2, 1, 3).reshape(k * k, k * k)
-        hess += (weight / max(norm, 1e-300)) * (np.kron(eye, pp) + np.kron(qq, eye) - cross - cross.T)
+        ops1, ops2 = np.asarray(ops1, dtype=float), np.asarray(ops2, dtype=float)
+        w = weight / max(float(np.sum(ops1 * ops1)), 1e-300)  # scale-free weights
+        pp += w * np.einsum("nij,nkj->ik", ops1, ops1)
+        qq += w * np.einsum("nji,njk->ik", ops2, ops2)
+        flat1.append(ops1.reshape(len(ops1), -1))
+        flat2.append(w * ops2.reshape(len(ops2), -1))
+    if terms:  # sum_j w_j kron(Y_j, X_j) as one product of the flattened operators, reordered
+        cross = (np.concatenate(flat2).T @ np.concatenate(flat1)).reshape(k, k, k, k)
+        hess = cross.transpose(0, 2, 1, 3).reshape(k * k, k * k)
+        hess = -(hess + hess.T)
+    else:
+        hess = np.zeros((k * k, k * k))
+    idx = np.arange(k)
+    blocks = hess.reshape(k, k, k, k)
+    blocks[idx, :, idx, :] += pp  # I (x) pp
+    blocks[:, idx, :, idx] += qq  # qq (x) I
+    hess[np.diag_indices(k * k)] += pen.ravel()
     rhs = scale * (b @ a.T).ravel()
-    return np.linalg.solve(hess, rhs).reshape(k, k)
+    try:
+        factor = scipy.linalg.cho_factor(hess, overwrite_a=False, check_finite=False)
+        return scipy.linalg.cho_solve(factor, rhs, check_finite=False).reshape(k, k)
+    except np.linalg.LinAlgError:  # only positive semi-definite (e.g. no Laplacian term)
+        return np.linalg.solve(hess, rhs).reshape(k, k)
 
 
 # ----------------------------------------------------------------- eqs. 6-11

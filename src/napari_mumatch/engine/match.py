@@ -2,10 +2,11 @@
 
 Both meshes are taken at unit area (:func:`unit_area`), so their spectra compare. :func:`match`
 builds a pool of starting maps: the functional map of eq. 5 from descriptors for the direct
-and the mirror hypothesis (optionally refined by the geodesic kernels of eqs. 6-11) and rigid
-alignments of both hands. Each start goes through ZoomOut (eqs. 12-15) and its handedness is
-measured from the map; the best map of each hand and the rigid start of each hand are then
-refined by the coupled (extrinsic) refinement of :mod:`.nonrigid`. The lowest geodesic
+and the mirror hypothesis, at two sizes (optionally refined by the geodesic kernels of eqs.
+6-11), and rigid alignments of both hands. Each start goes through ZoomOut (eqs. 12-15) to a
+screening size, the best two of each hand on to k_max, and its handedness is measured from
+the map; the best map of each hand and the rigid start of each hand are then refined by the
+coupled (extrinsic) refinement of :mod:`.nonrigid`. The lowest geodesic
 distortion (eq. 19) wins within each hand, :func:`_choose_hand` picks the hand from extrinsic
 fits, the product manifold filter (section 3.2.3, off by default) optionally makes the map
 bijective, and it is lifted to the vertices of the input files. Independent steps run on
@@ -18,6 +19,7 @@ vertex, which is what is exported.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -42,8 +44,11 @@ SCREEN_K = 40  # ZoomOut size at which the starts are compared
 class _Shape:
     """A prepared mesh plus per-match derived quantities (computed once per call)."""
 
-    def __init__(self, p: PreparedMesh, desc: np.ndarray):
+    def __init__(self, p: PreparedMesh, desc: np.ndarray, k_ops: int = 0):
         self.p, self.desc = p, desc
+        # operators are built once at the largest size used (k_ops) and sliced: the operators
+        # at size k are the leading k x k blocks of those at any larger size
+        self.k_ops = k_ops
         self._jmats, self._ops, self._samples = {}, {}, {}
 
     def jmats(self, k: int, k_max: int):
@@ -65,17 +70,19 @@ class _Shape:
 
     def dcomm_ops(self, k: int):
         """Multiplication operators of the normalised descriptors, as eq. 5 would compute them."""
-        if ("dcomm", k) not in self._ops:
-            self._ops[("dcomm", k)] = fm.multiplication_operators(self.normalized(), self.p.evecs, self.p.mass, k)
-        return self._ops[("dcomm", k)]
+        size = max(k, self.k_ops)
+        if ("dcomm", size) not in self._ops:
+            self._ops[("dcomm", size)] = fm.multiplication_operators(self.normalized(), self.p.evecs, self.p.mass, size)
+        return self._ops[("dcomm", size)][:, :k, :k]
 
     def orient_ops(self, k: int):
-        if ("orient", k) not in self._ops:
+        size = max(k, self.k_ops)
+        if ("orient", size) not in self._ops:
             d = self.normalized()
             d = d[:, np.linspace(0, d.shape[1] - 1, min(N_ORIENT_OPS, d.shape[1])).astype(int)]
-            self._ops[("orient", k)] = fm.orientation_operators(d, self.p.vertices, self.p.faces, self.p.evecs,
-                                                                self.p.mass, k)
-        return self._ops[("orient", k)]
+            self._ops[("orient", size)] = fm.orientation_operators(d, self.p.vertices, self.p.faces, self.p.evecs,
+                                                                   self.p.mass, size)
+        return self._ops[("orient", size)][:, :k, :k]
 
 
 def unit_area(p: PreparedMesh) -> PreparedMesh:
@@ -86,8 +93,6 @@ def unit_area(p: PreparedMesh) -> PreparedMesh:
     areas 25x apart in TEETH) are not comparable and ZoomOut's nearest neighbours collapse
     onto a few vertices. Geodesics are only used relative to their mean and stay as they are.
     """
-    import dataclasses
-
     a = p.area
     return dataclasses.replace(p, vertices=p.vertices / np.sqrt(a), mass=p.mass / a, evecs=p.evecs * np.sqrt(a),
                                evals=p.evals * a)
@@ -206,6 +211,8 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     threads = match_threads(mc)
     hands = {"never": [False], "always": [True], "auto": [False, True]}[mc.reflection]
     # the per-shape caches (orientation operators, samples) are filled before the threads start
+    sizes = [mc.k] + ([mc.k_second] if mc.k_second and mc.k_second != mc.k else [])
+    s1.k_ops = s2.k_ops = max(sizes)
     if mc.w_orient > 0:
         s1.orient_ops(mc.k), s2.orient_ops(mc.k)
     if mc.w_dcomm > 0:
@@ -214,18 +221,20 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples)
 
     def start(job):
-        kind, hand = job
+        kind, hand, k = job
         if kind == "rigid":  # both hands' residuals are needed for the hand decision
             t0 = time.perf_counter()
             out = rigid_starts(s1.p.vertices, s2.p.vertices, hands=(hand,))
             _add_time(timings, "rigid", t0)
             return out
-        return _intrinsic_start(s1, s2, mc, -1 if hand else 1, timings)
+        return _intrinsic_start(s1, s2, dataclasses.replace(mc, k=k), -1 if hand else 1, timings)
 
-    jobs = [("spectral", r) for r in hands if mc.w_orient > 0 or not r]  # without it eq. 5 has no handedness
-    rigid_jobs = [("rigid", False), ("rigid", True)] if mc.rigid_starts else []
+    # without the orientation term eq. 5 has no handedness: one start per size
+    jobs = [("spectral", r, k) for k in sizes for r in hands if mc.w_orient > 0 or not r]
+    rigid_jobs = [("rigid", False, 0), ("rigid", True, 0)] if mc.rigid_starts else []
     done = parallel_map(start, rigid_jobs + jobs, threads)  # the longer rigid jobs first
-    starts = [(f"spectral-{'mirror' if r else 'direct'}", r, C) for (_, r), C in zip(jobs, done[len(rigid_jobs):])]
+    starts = [(f"spectral-{'mirror' if r else 'direct'}" + (f"-k{k}" if k != mc.k else ""), r, C)
+              for (_, r, k), C in zip(jobs, done[len(rigid_jobs):])]
     residuals, rigid_maps = {}, {}
     if mc.rigid_starts:
         for p2p0, reflected, res in [s for hand_starts in done[: len(rigid_jobs)] for s in hand_starts]:
@@ -234,8 +243,8 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
                 rigid_maps[reflected] = p2p0
                 C0 = rf.fmap_from_pointmap(p2p0, s1.p.evecs[:, : mc.k], s2.p.evecs[:, : mc.k], s2.p.mass)
                 starts.append((f"rigid-{'mirror' if reflected else 'direct'}", reflected, C0))
-    # Every start goes up to a middle size and is scored there; only the best start of
-    # each handedness is carried on to k_max (ZoomOut's cost grows with k).
+    # Every start goes up to a middle size and is scored there; only the best few starts
+    # of each handedness are carried on to k_max (ZoomOut's cost grows with k).
     k_mid = min(mc.k_max, max(mc.k + 1, SCREEN_K))
 
     def screen(item):
@@ -244,12 +253,9 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
         reflected = map_reverses_orientation(p2p, s1.p.vertices, s1.p.faces, s2.p.vertices, s2.p.faces)
         return name, reflected, C, p2p, _distortion(p2p, s1.p, s2.p, mc)
 
-    screened = {}
-    for cand in parallel_map(screen, starts, threads):
-        if cand[1] not in screened or cand[4] < screened[cand[1]][4]:
-            screened[cand[1]] = cand
-    if any(h in screened for h in hands):
-        screened = {h: c for h, c in screened.items() if h in hands}
+    screened = _best_per_hand(parallel_map(screen, starts, threads), mc.finish_starts)
+    if any(c[1] in hands for c in screened):
+        screened = [c for c in screened if c[1] in hands]
 
     def finish(cand):
         name, reflected, C, p2p, d = cand
@@ -258,10 +264,19 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
             d = _distortion(p2p, s1.p, s2.p, mc)
         return name, reflected, C, p2p, d
 
-    out = parallel_map(finish, screened.values(), threads)
+    out = _best_per_hand(parallel_map(finish, screened, threads))
     if mc.coupled:
         out += _coupled_candidates(s1, s2, out, rigid_maps, mc, timings, threads)
     return out, residuals
+
+
+def _best_per_hand(cands, n: int = 1):
+    """The ``n`` candidates of lowest distortion of each hand, in their original order."""
+    keep = []
+    for hand in (False, True):
+        own = [c for c in cands if c[1] == hand]
+        keep += sorted(own, key=lambda c: c[4])[:n]
+    return [c for c in cands if any(c is k for k in keep)]
 
 
 def _coupled_candidates(s1: _Shape, s2: _Shape, refined, rigid_maps: dict, mc, timings: dict, threads: int = 1):
@@ -365,6 +380,23 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc, cands=()):
     return mirror
 
 
+def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> str:
+    """How the chosen map is refined at the files' resolution: ``"always"`` (intrinsically:
+    ZoomOut and the local polish), ``"gated"``, ``"coupled"`` or ``"never"``.
+
+    An extrinsically coupled map is not refined intrinsically by default: that pulls it back
+    towards the intrinsic optimum, which on non-isometric pairs (teeth of different families)
+    is the wrong map. Unless its best similarity fit is poor (``match.input_refine_pose_residual``):
+    the shapes then differ by a pose (bodies), not by their shape, and the intrinsic refinement
+    is the right one.
+    """
+    if not name.endswith("+coupled"):
+        return "always"
+    if extrinsic_residual(p2p, target.vertices, source.vertices, reflected) > mc.input_refine_pose_residual:
+        return "always"
+    return mc.input_refine_coupled
+
+
 def _check_memory(source, target, mc, config):
     """Refuse, with what it would need, a pair whose dense steps exceed the memory budget."""
     from .memory import check_budget, estimate_dense_bytes
@@ -379,11 +411,9 @@ def _check_memory(source, target, mc, config):
 
 
 def _match(source, target, config, descriptors, warn):
-    import dataclasses
-
     mc = config.match
     # the initial map must leave room for ZoomOut: k is capped at half of k_max
-    mc = dataclasses.replace(mc, k=max(2, min(mc.k, mc.k_max // 2)))
+    mc = dataclasses.replace(mc, k=max(2, min(mc.k, mc.k_max // 2)), k_second=min(mc.k_second, mc.k_max // 2))
     for w in _check_pair(source, target, mc):
         (warn or (lambda m: None))(w)
     _check_memory(source, target, mc, config)
@@ -417,10 +447,7 @@ def _match(source, target, config, descriptors, warn):
     input_map = input_resolution_map(p2p, source.provenance, target.provenance, target.vertices,
                                      target.input_vertices)
     refined = {}
-    # an extrinsically coupled map is not refined intrinsically by default: that pulls it back
-    # towards the intrinsic optimum, which on non-isometric pairs is the wrong map
-    coupled = chosen_name.endswith("+coupled")
-    mode = mc.input_refine_coupled if coupled else "always"
+    mode = _input_refine_mode(chosen_name, p2p, source, target, reflected, mc)
     if mc.input_refine and mode != "never" and source.input_evecs is not None and target.input_evecs is not None:
         t0 = time.perf_counter()
         if mode == "coupled":
