@@ -95,7 +95,7 @@ class MatchConfig:
     k_second: int = param(40, "Size of a second initial functional map of eq. 5, solved beside k for each hand "
                           "(0 = none); every start is refined and the lowest distortion wins. Eq. 5's answer on "
                           "near-symmetric bodies depends on k (FAUST 082->087: 9.3 from k = 30 alone, 2.5 with this "
-                          "start; FAUST mean 2.28 -> 2.02, TEETH unchanged; docs/benchmarks.md). Capped at k_max / 2.",
+                          "start; with finish_starts 2, FAUST mean 2.18 -> 1.91, TEETH 6.01 -> 6.00; docs/benchmarks.md). Capped at k_max / 2.",
                           (0, 100))
     finish_starts: int = param(2, "Starts of each hand carried from the screening size (40) to k_max; the lowest "
                                "distortion there wins (the order at 40 is not always the order at k_max).", (1, 10))
@@ -122,8 +122,9 @@ class MatchConfig:
     zoomout_samples: int = param(500, "Vertices (farthest-point samples) used by ZoomOut's intermediate maps; "
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
-                      "with the coupled refinement it lowers accuracy (TEETH mean 6.07 -> 6.64, FAUST 2.33 -> 2.56, "
-                      "docs/benchmarks.md) and costs ~0.3 s per pair; turn it on (--pmf) when a bijection is needed.")
+                      "after the coupled refinement it lowers the accuracy on teeth of different shapes (TEETH mean 6.00 -> "
+                      "6.33), though it helps near-isometric bodies (FAUST 1.91 -> 1.81; docs/benchmarks.md), and costs "
+                      "~0.3 s per pair; turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
                              (0.01, 2.0))
@@ -137,7 +138,7 @@ class MatchConfig:
                                "quantisation to N resampled vertices.")
     input_refine_coupled: str = param(
         "coupled", "Input refinement of maps that come from the coupled refinement: coupled (its last stage run again "
-        "at the files' resolution, which keeps the extrinsic fit: TEETH mean 6.07 -> 6.01, FAUST 2.33 -> 2.28), never "
+        "at the files' resolution, which keeps the extrinsic fit: TEETH mean 6.06 -> 6.00, FAUST 2.06 -> 2.02), never "
         "(kept as lifted), gated (the intrinsic refinement, kept when it does not raise the distortion), always (the "
         "intrinsic refinement: FAUST 2.16 but TEETH 6.26, as it moves these fits away from the landmarks; "
         "docs/benchmarks.md).",
