@@ -79,3 +79,67 @@ def test_input_basis_first_gives_the_same_preparation(cfg):
         if k not in ("timings", "report"):  # both hold times
             np.testing.assert_array_equal(v, b.to_arrays()[k], err_msg=k)
     assert {k: v for k, v in a.report.items() if k != "time"} == {k: v for k, v in b.report.items() if k != "time"}
+
+
+def _same_preparation(a, b):
+    assert a.name == b.name
+    for key in ("vertices", "faces", "evecs", "evals", "geodesics", "descriptors", "input_evecs"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+
+
+def _collecting_with_pid(*args):
+    """Stands in for workflows._prepare_collecting in the child (module level: it is pickled)."""
+    import os
+
+    from napari_mumatch.engine.workflows import prepare_pair
+
+    prepared, messages = prepare_pair.__globals__["_real_collecting"](*args)
+    return prepared, messages + [f"pid {os.getpid()}"]
+
+
+def _die(*args):
+    import os
+
+    os._exit(9)
+
+
+def test_prepare_pair_in_a_child_process_gives_the_same_meshes_and_warnings(cfg, monkeypatch):
+    """The target is prepared in a forked child: same arrays as one thread, warnings passed on."""
+    import os
+
+    from napari_mumatch.engine import workflows
+    from napari_mumatch.engine.samples import disc_mesh
+
+    if not workflows._can_fork():
+        pytest.skip("no fork here (or other threads running)")
+    disc, speck = disc_mesh(20), sphere_mesh(1, radius=0.05)
+    # a second, small component: the preparation keeps the disc and says so
+    tgt = Mesh(np.vstack([disc.vertices, speck.vertices + 3.0]),
+               np.vstack([disc.faces, speck.faces + len(disc.vertices)]), name="disc")
+    src = sphere_mesh(4, name="sphere")
+    cache = Cache(enabled=False)
+    alone = []
+    one = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=1), cache, alone.append)
+    monkeypatch.setitem(workflows.__dict__, "_real_collecting", workflows._prepare_collecting)
+    monkeypatch.setattr(workflows, "_prepare_collecting", _collecting_with_pid)
+    seen = []
+    two = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache, seen.append)
+    for a, b in zip(one, two):
+        _same_preparation(a, b)
+    assert alone and seen[:-1] == alone  # the kept-component warning, in the same order
+    assert seen[-1].startswith("pid ") and seen[-1] != f"pid {os.getpid()}"  # it ran in another process
+
+
+def test_prepare_pair_survives_a_dying_child(cfg, monkeypatch):
+    """A child process that dies (e.g. killed for memory) is replaced by preparing here."""
+    from napari_mumatch.engine import workflows
+
+    if not workflows._can_fork():
+        pytest.skip("no fork here (or other threads running)")
+    monkeypatch.setattr(workflows, "_prepare_collecting", _die)
+    src, tgt = sphere_mesh(4, name="a"), ellipsoid_mesh(subdivisions=4, name="b")
+    cache = Cache(enabled=False)
+    got = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache)
+    want = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=1), cache)
+    for a, b in zip(got, want):
+        _same_preparation(a, b)

@@ -99,9 +99,8 @@ def match_files(source, target, output, config: Config | None = None, force: boo
     """
     from .cache import Cache
     from .correspondence import write_csv
-    from .match import parallel_map, match, match_threads
+    from .match import match
     from .mesh_io import read_mesh
-    from .prepare import prepare
 
     config = config or Config()
     output = check_writable(output, force)
@@ -109,11 +108,61 @@ def match_files(source, target, output, config: Config | None = None, force: boo
         raise MumatchError(f"{output}: the correspondence output must be a .csv file.")
     cache = Cache(config.cache.folder or None, enabled=config.cache.enabled)
     src_mesh, tgt_mesh = read_mesh(source), read_mesh(target)
-    # the two preparations are independent: on two threads when match.threads allows
-    # (the second starts with its input eigenbasis, so that the two GIL-bound eigensolvers
-    # run beside the other one's GIL-free stages instead of at the same time)
-    ps, pt = parallel_map(lambda job: prepare(job[0], config, cache=cache, warn=warn, input_basis_first=job[1]),
-                          ((src_mesh, False), (tgt_mesh, True)), match_threads(config.match))
+    ps, pt = prepare_pair(src_mesh, tgt_mesh, config, cache, warn)
     corr = match(ps, pt, config, descriptors=descriptors, warn=warn)
     write_csv(output, corr.input_map, src_mesh.vertices, tgt_mesh.vertices)
     return corr
+
+
+def _prepare_collecting(mesh, config, cache, input_basis_first):
+    """:func:`.prepare.prepare` in a child process: the warnings are returned, not printed."""
+    from .prepare import prepare
+
+    messages = []
+    return prepare(mesh, config, cache=cache, warn=messages.append, input_basis_first=input_basis_first), messages
+
+
+def _can_fork() -> bool:
+    """A child process can be forked safely: POSIX fork exists and no other Python thread runs
+    (a thread holding a lock at the fork would leave it held in the child)."""
+    import multiprocessing
+    import threading
+
+    return "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+
+
+def prepare_pair(source, target, config: Config, cache, warn=None):
+    """Prepare the two meshes of one match side by side; returns ``(source, target)`` prepared.
+
+    The preparations are independent. Several of their stages hold the GIL (ARPACK's
+    iteration, the remesher, first-call imports), so on two threads they took 1.8 s for two
+    5000-vertex files against 0.72 s each alone; the target is therefore prepared in a forked
+    child process while this one prepares the source (1.25 s for both, measured in one
+    process; docs/benchmarks.md). Without fork, with other threads running, or with
+    ``match.threads`` 1 (batch workers), two threads or one are used as before; a child that
+    dies (e.g. out of memory) is replaced by preparing here. Results are identical either way.
+    """
+    from concurrent.futures.process import BrokenProcessPool
+
+    from .match import match_threads, parallel_map
+    from .prepare import prepare
+
+    threads = match_threads(config.match)
+    if threads > 1 and _can_fork():
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        try:
+            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+                child = pool.submit(_prepare_collecting, target, config, cache, True)
+                first = prepare(source, config, cache=cache, warn=warn)
+                second, messages = child.result()
+            for message in messages:
+                (warn or (lambda m: None))(message)
+            return first, second
+        except BrokenProcessPool:
+            pass
+    # on threads, the second starts with its input eigenbasis, so that the two GIL-bound
+    # eigensolvers run beside the other one's GIL-free stages instead of at the same time
+    return tuple(parallel_map(lambda job: prepare(job[0], config, cache=cache, warn=warn, input_basis_first=job[1]),
+                              ((source, False), (target, True)), threads))
