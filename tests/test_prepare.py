@@ -81,65 +81,71 @@ def test_input_basis_first_gives_the_same_preparation(cfg):
     assert {k: v for k, v in a.report.items() if k != "time"} == {k: v for k, v in b.report.items() if k != "time"}
 
 
-def _same_preparation(a, b):
-    assert a.name == b.name
-    for key in ("vertices", "faces", "evecs", "evals", "geodesics", "descriptors", "input_evecs"):
-        np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+_PAIR_SCRIPT = """
+import os, sys
+import numpy as np
+from napari_mumatch.engine import workflows
+from napari_mumatch.engine.cache import Cache
+from napari_mumatch.engine.config import Config
+from napari_mumatch.engine.mesh import Mesh
+from napari_mumatch.engine.samples import disc_mesh, sphere_mesh
+
+real = workflows._prepare_collecting
 
 
-def _collecting_with_pid(*args):
-    """Stands in for workflows._prepare_collecting in the child (module level: it is pickled)."""
-    import os
-
-    from napari_mumatch.engine.workflows import prepare_pair
-
-    prepared, messages = prepare_pair.__globals__["_real_collecting"](*args)
-    return prepared, messages + [f"pid {os.getpid()}"]
+def with_pid(*args):  # runs in the child
+    prepared, messages = real(*args)
+    return prepared, messages + ["pid %d" % os.getpid()]
 
 
-def _die(*args):
-    import os
-
+def die(*args):
     os._exit(9)
 
 
-def test_prepare_pair_in_a_child_process_gives_the_same_meshes_and_warnings(cfg, monkeypatch):
-    """The target is prepared in a forked child: same arrays as one thread, warnings passed on."""
-    import os
-
-    from napari_mumatch.engine import workflows
-    from napari_mumatch.engine.samples import disc_mesh
-
-    if not workflows._can_fork():
-        pytest.skip("no fork here (or other threads running)")
-    disc, speck = disc_mesh(20), sphere_mesh(1, radius=0.05)
-    # a second, small component: the preparation keeps the disc and says so
-    tgt = Mesh(np.vstack([disc.vertices, speck.vertices + 3.0]),
-               np.vstack([disc.faces, speck.faces + len(disc.vertices)]), name="disc")
-    src = sphere_mesh(4, name="sphere")
-    cache = Cache(enabled=False)
-    alone = []
-    one = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=1), cache, alone.append)
-    monkeypatch.setitem(workflows.__dict__, "_real_collecting", workflows._prepare_collecting)
-    monkeypatch.setattr(workflows, "_prepare_collecting", _collecting_with_pid)
-    seen = []
-    two = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache, seen.append)
-    for a, b in zip(one, two):
-        _same_preparation(a, b)
-    assert alone and seen[:-1] == alone  # the kept-component warning, in the same order
-    assert seen[-1].startswith("pid ") and seen[-1] != f"pid {os.getpid()}"  # it ran in another process
+def same(x, y):
+    for a, b in zip(x, y):
+        assert a.name == b.name
+        for key in ("vertices", "faces", "evecs", "evals", "geodesics", "descriptors", "input_evecs"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
 
 
-def test_prepare_pair_survives_a_dying_child(cfg, monkeypatch):
-    """A child process that dies (e.g. killed for memory) is replaced by preparing here."""
-    from napari_mumatch.engine import workflows
+cfg = Config().replace("resample", n_vertices=400).replace("spectral", n_eigen=30).replace(
+    "descriptors", n_eigen=30, n_hks=8, n_wks=8)
+disc, speck = disc_mesh(20), sphere_mesh(1, radius=0.05)
+# a second, small component: the preparation keeps the disc and says so
+tgt = Mesh(np.vstack([disc.vertices, speck.vertices + 3.0]),
+           np.vstack([disc.faces, speck.faces + len(disc.vertices)]), name="disc")
+src = sphere_mesh(4, name="sphere")
+cache = Cache(enabled=False)
+assert workflows._can_fork(), "a fresh interpreter must be able to fork"
+alone = []
+one = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=1), cache, alone.append)
+workflows._prepare_collecting = with_pid
+seen = []
+two = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache, seen.append)
+same(one, two)
+assert alone and seen[:-1] == alone, (alone, seen)  # the kept-component warning, in order
+assert seen[-1].startswith("pid ") and seen[-1] != "pid %d" % os.getpid(), seen  # another process
+workflows._prepare_collecting = die  # a child that dies: prepared here instead
+same(one, workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache))
+print("OK")
+"""
 
-    if not workflows._can_fork():
-        pytest.skip("no fork here (or other threads running)")
-    monkeypatch.setattr(workflows, "_prepare_collecting", _die)
-    src, tgt = sphere_mesh(4, name="a"), ellipsoid_mesh(subdivisions=4, name="b")
-    cache = Cache(enabled=False)
-    got = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache)
-    want = workflows.prepare_pair(src, tgt, cfg.replace("match", threads=1), cache)
-    for a, b in zip(got, want):
-        _same_preparation(a, b)
+
+def test_prepare_pair_in_a_child_process(tmp_path):
+    """The target is prepared in a forked child: the same arrays as on one thread, the child's
+    warnings passed on in order, and a child that dies replaced by preparing in the parent.
+
+    Run in a fresh interpreter: fork is only used when no other thread runs, which the test
+    session cannot promise; the timeout turns a hang into a failure.
+    """
+    import multiprocessing
+    import subprocess
+    import sys
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    script = tmp_path / "pair.py"
+    script.write_text(_PAIR_SCRIPT)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out.stderr[-2000:]
