@@ -25,7 +25,9 @@ Maps that come from the extrinsically coupled refinement get neither step by
 default (``match.input_refine_coupled``, see :func:`.match.match`): both moved
 these fits away from the TEETH landmarks, and the distortion could not tell a
 better map from a worse one. :func:`coupled_input_map` runs the last stage of the
-coupled refinement again at the files' resolution instead.
+coupled refinement again at the files' resolution instead, unless the map fits no
+similarity transform well (a change of pose, not of shape: ``match.input_refine_pose_residual``),
+when the intrinsic steps are applied.
 
 pyFM matches at full resolution and has no notion of a resampled proxy, so there
 is no library routine for this transfer; it is a few lines over
