@@ -47,7 +47,8 @@ class Correspondence:
     input_refined : dict
         Which steps of the refinement at the files' resolution were kept
         (``{"zoomout": bool, "polish": bool}``, plus ``"gate": [before, after]`` distortions
-        when it was gated; empty when it did not run).
+        when it was gated; ``{"coupled": True}`` for a coupled map refined by its own last
+        stage; empty when it did not run).
     """
 
     source_name: str

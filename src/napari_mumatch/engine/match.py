@@ -44,11 +44,11 @@ SCREEN_K = 40  # ZoomOut size at which the starts are compared
 class _Shape:
     """A prepared mesh plus per-match derived quantities (computed once per call)."""
 
-    def __init__(self, p: PreparedMesh, desc: np.ndarray, k_ops: int = 0):
+    def __init__(self, p: PreparedMesh, desc: np.ndarray):
         self.p, self.desc = p, desc
-        # operators are built once at the largest size used (k_ops) and sliced: the operators
-        # at size k are the leading k x k blocks of those at any larger size
-        self.k_ops = k_ops
+        # operators are built once at the largest size used (set by _candidates) and sliced:
+        # the operators at size k are the leading k x k blocks of those at any larger size
+        self.k_ops = 0
         self._jmats, self._ops, self._samples = {}, {}, {}
 
     def jmats(self, k: int, k_max: int):
@@ -270,6 +270,11 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     return out, residuals
 
 
+def _is_coupled(name: str) -> bool:
+    """Whether a candidate (by its name) comes from the coupled refinement."""
+    return name.endswith("+coupled")
+
+
 def _best_per_hand(cands, n: int = 1):
     """The ``n`` candidates of lowest distortion of each hand, in their original order."""
     keep = []
@@ -371,10 +376,7 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc, cands=()):
 
     if ratio(direct, mirror) >= mc.reflection_margin:
         return direct
-    intrinsic = {}
-    for c in cands:
-        if not c[0].endswith("+coupled") and (c[1] not in intrinsic or c[4] < intrinsic[c[1]][4]):
-            intrinsic[c[1]] = c
+    intrinsic = {c[1]: c for c in _best_per_hand([c for c in cands if not _is_coupled(c[0])])}
     if len(intrinsic) == 2 and ratio(intrinsic[False], intrinsic[True]) >= mc.reflection_margin:
         return direct
     return mirror
@@ -390,7 +392,7 @@ def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> s
     the shapes then differ by a pose (bodies), not by their shape, and the intrinsic refinement
     is the right one.
     """
-    if not name.endswith("+coupled"):
+    if not _is_coupled(name):
         return "always"
     if extrinsic_residual(p2p, target.vertices, source.vertices, reflected) > mc.input_refine_pose_residual:
         return "always"
@@ -422,10 +424,7 @@ def _match(source, target, config, descriptors, warn):
     timings: dict[str, float] = {}
     wall = time.perf_counter()
     cands, residuals = _candidates(s1, s2, mc, timings)
-    best = {}
-    for c in cands:
-        if c[1] not in best or c[4] < best[c[1]][4]:
-            best[c[1]] = c
+    best = {c[1]: c for c in _best_per_hand(cands)}
     scores = {c[0]: float(c[4]) for c in cands}
     chosen = _choose_hand(best, residuals, source, target, mc, cands)
     chosen_name, reflected, C, p2p, dist = chosen
@@ -447,8 +446,9 @@ def _match(source, target, config, descriptors, warn):
     input_map = input_resolution_map(p2p, source.provenance, target.provenance, target.vertices,
                                      target.input_vertices)
     refined = {}
-    mode = _input_refine_mode(chosen_name, p2p, source, target, reflected, mc)
-    if mc.input_refine and mode != "never" and source.input_evecs is not None and target.input_evecs is not None:
+    can_refine = mc.input_refine and source.input_evecs is not None and target.input_evecs is not None
+    mode = _input_refine_mode(chosen_name, p2p, source, target, reflected, mc) if can_refine else "never"
+    if mode != "never":
         t0 = time.perf_counter()
         if mode == "coupled":
             input_map, refined = coupled_input_map(input_map, source, target, mc, reflected), {"coupled": True}

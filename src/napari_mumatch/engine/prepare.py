@@ -154,7 +154,7 @@ def prepare(mesh: Mesh, config: Config | None = None, cache: Cache | None = None
         Compute the input file's eigenbasis before the other stages instead of after
         them (the same result). ARPACK holds the GIL, so two preparations on two
         threads run faster when their eigensolvers do not coincide
-        (:func:`.workflows.match_files` starts one of them this way).
+        (:func:`.workflows.prepare_pair` starts one of them this way when it uses threads).
 
     Raises
     ------

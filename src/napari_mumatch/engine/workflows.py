@@ -114,12 +114,12 @@ def match_files(source, target, output, config: Config | None = None, force: boo
     return corr
 
 
-def _prepare_collecting(mesh, config, cache, input_basis_first):
+def _prepare_collecting(mesh, config, cache):
     """:func:`.prepare.prepare` in a child process: the warnings are returned, not printed."""
     from .prepare import prepare
 
     messages = []
-    return prepare(mesh, config, cache=cache, warn=messages.append, input_basis_first=input_basis_first), messages
+    return prepare(mesh, config, cache=cache, warn=messages.append), messages
 
 
 def _can_fork() -> bool:
@@ -154,7 +154,7 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
 
         try:
             with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
-                child = pool.submit(_prepare_collecting, target, config, cache, True)
+                child = pool.submit(_prepare_collecting, target, config, cache)
                 first = prepare(source, config, cache=cache, warn=warn)
                 second, messages = child.result()
             for message in messages:
