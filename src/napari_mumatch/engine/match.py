@@ -35,6 +35,7 @@ from .mesh import boundary_edges
 from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
 from .rigid import rigid_starts
+from .threads import parallel_map, worker_pool
 
 _LOCK = threading.Lock()
 N_ORIENT_OPS = 10  # descriptors used for the orientation operators
@@ -187,18 +188,6 @@ def match_threads(mc) -> int:
     return min(2, cpus)
 
 
-def parallel_map(fn, items, threads: int):
-    """``[fn(x) for x in items]``, on ``threads`` threads (numpy, scipy's k-d tree and lapjv
-    release the GIL in the heavy parts); results in input order, so output is unchanged."""
-    items = list(items)
-    if threads <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(min(threads, len(items))) as pool:
-        return list(pool.map(fn, items))
-
-
 def _add_time(timings: dict, stage: str, t0: float):
     """Add the seconds since ``t0`` to a stage; stages on several threads add up CPU time,
     which can exceed the wall time (``timings["wall"]``)."""
@@ -330,8 +319,9 @@ def match(source: PreparedMesh, target: PreparedMesh, config: Config | None = No
 
     # One BLAS thread: the many small products below run several times slower with
     # OpenBLAS threads on small machines (measured: 5x on 2 cores).
-    with threadpool_limits(1, user_api="blas"):
-        return _match(source, target, config or Config(), descriptors, warn)
+    config = config or Config()
+    with threadpool_limits(1, user_api="blas"), worker_pool(match_threads(config.match)):
+        return _match(source, target, config, descriptors, warn)
 
 
 def extrinsic_residual(p2p_21, vertices1, vertices2, reflected: bool) -> float:

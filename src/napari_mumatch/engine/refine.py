@@ -21,6 +21,7 @@ import scipy.linalg
 from scipy.spatial import cKDTree
 
 from .errors import MumatchError
+from .threads import parallel_map
 
 
 def _nearest(data, query, chunk=2048, threads: int = 1):
@@ -47,15 +48,7 @@ def _nearest(data, query, chunk=2048, threads: int = 1):
 
     if threads > 1:
         chunk = min(chunk, -(-len(query) // threads))
-    starts = range(0, len(query), chunk)
-    if threads > 1 and len(query) > chunk:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(block, starts))
-    else:
-        for s in starts:
-            block(s)
+    parallel_map(block, range(0, len(query), chunk), threads)
     return out
 
 

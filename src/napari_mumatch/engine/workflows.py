@@ -144,8 +144,9 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
     """
     from concurrent.futures.process import BrokenProcessPool
 
-    from .match import match_threads, parallel_map
+    from .match import match_threads
     from .prepare import prepare
+    from .threads import parallel_map
 
     threads = match_threads(config.match)
     if threads > 1 and _can_fork():
