@@ -88,6 +88,10 @@ def test_pmf_bijection_and_denoising(iso):
         out = rf.product_manifold_filter(start, g1, g2, mu1, mu2, rf.pmf_sigmas(3, 0.4, 0.2), n_samples=n_samples)
         np.testing.assert_array_equal(np.sort(out), np.arange(n))
         assert accuracy(out, perm) > 0.97
+        # the kernels and their product on two threads: the same map
+        two = rf.product_manifold_filter(start, g1, g2, mu1, mu2, rf.pmf_sigmas(3, 0.4, 0.2), n_samples=n_samples,
+                                         threads=2)
+        np.testing.assert_array_equal(two, out)
 
 
 def test_farthest_point_sampling_spreads(iso):

@@ -202,12 +202,17 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     # the per-shape caches (orientation operators, samples) are filled before the threads start
     sizes = [mc.k] + ([mc.k_second] if mc.k_second and mc.k_second != mc.k else [])
     s1.k_ops = s2.k_ops = max(sizes)
-    if mc.w_orient > 0:
-        s1.orient_ops(mc.k), s2.orient_ops(mc.k)
-    if mc.w_dcomm > 0:
-        s1.dcomm_ops(mc.k), s2.dcomm_ops(mc.k)
-    if mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices):
-        s1.samples(mc.zoomout_samples), s2.samples(mc.zoomout_samples)
+    subsample = mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices)
+
+    def fill(shape: _Shape):  # one shape per thread: each fills only its own caches
+        if mc.w_orient > 0:
+            shape.orient_ops(mc.k)
+        if mc.w_dcomm > 0:
+            shape.dcomm_ops(mc.k)
+        if subsample:
+            shape.samples(mc.zoomout_samples)
+
+    parallel_map(fill, (s1, s2), threads)
 
     def start(job):
         kind, hand, k = job
@@ -424,7 +429,7 @@ def _match(source, target, config, descriptors, warn):
         sig = rf.pmf_sigmas(mc.pmf_iterations, max(0.5, mc.pmf_sigma), mc.pmf_sigma)
         p2p = rf.product_manifold_filter(p2p, target.geodesics, source.geodesics, target.mean_geodesic,
                                          source.mean_geodesic, sig, n_samples=mc.pmf_samples or None,
-                                         resolution=mc.pmf_resolution)
+                                         resolution=mc.pmf_resolution, threads=match_threads(mc))
         timings["pmf"] = time.perf_counter() - t0
         dist = rf.map_distortion(p2p, target.geodesics, source.geodesics, n_samples=mc.distortion_samples,
                                  seed=mc.seed, scale1=target.mean_geodesic, scale2=source.mean_geodesic)

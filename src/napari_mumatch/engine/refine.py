@@ -251,7 +251,8 @@ def pmf_sigmas(n_iter=5, start=0.5, stop=0.3):
 
 
 def product_manifold_filter(
-    p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None, resolution=0.0
+    p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None, resolution=0.0,
+    threads: int = 1,
 ):
     """Product manifold filter (eq. 16): kernel density in the product space + assignment.
 
@@ -277,6 +278,9 @@ def product_manifold_filter(
         Vertices of shape 2 to use instead of farthest-point sampling.
     resolution : float
         Rounding of the assignment's costs (see :func:`assign`); 0 = exact.
+    threads : int
+        Threads for the kernels and their product (the assignment itself is serial);
+        the result does not depend on it.
 
     Returns
     -------
@@ -286,9 +290,17 @@ def product_manifold_filter(
     if samples is None:
         samples = np.arange(len(geodesics2)) if n_samples is None else farthest_point_sampling(geodesics2, n_samples)
     for s in sigmas:
-        k1 = _kernel(geodesics1[:, p2p[samples]], s * mu1)  # (N1, n)
-        k2 = _kernel(geodesics2[:, samples], s * mu2)  # (N2, n)
-        p2p = assign(k1 @ k2.T, maximize=True, resolution=resolution)
+        # (N1, n) and (N2, n) kernels, then their (N1, N2) product in row blocks
+        k1, k2 = parallel_map(lambda job: _kernel(job[0][:, job[1]], job[2]),
+                              [(geodesics1, p2p[samples], s * mu1), (geodesics2, samples, s * mu2)], threads)
+        score = np.empty((len(k1), len(k2)), dtype=np.result_type(k1, k2))
+        rows = -(-len(k1) // max(threads, 1))
+
+        def block(r):
+            np.matmul(k1[r : r + rows], k2.T, out=score[r : r + rows])
+
+        parallel_map(block, range(0, len(k1), rows), threads)
+        p2p = assign(score, maximize=True, resolution=resolution)
     return p2p
 
 
