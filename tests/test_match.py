@@ -288,3 +288,22 @@ def test_pose_rule_refines_badly_fitting_coupled_maps_intrinsically():
     assert _input_refine_mode("rigid-direct+coupled", scrambled, shape, shape, False, mc) == "always"
     never = Config().replace("match", input_refine_coupled="never", input_refine_pose_residual=1e9).match
     assert _input_refine_mode("rigid-direct+coupled", scrambled, shape, shape, False, never) == "never"
+
+
+def test_the_filter_does_not_change_how_the_map_is_refined_at_input_resolution(cfg, monkeypatch):
+    """The pose rule sees the chosen map as the pipeline produced it, with or without the filter."""
+    import napari_mumatch.engine.match as m
+
+    seen = []
+    real = m._input_refine_mode
+    monkeypatch.setattr(m, "_input_refine_mode", lambda name, p2p, *a: seen.append((name, p2p.copy())) or real(name, p2p, *a))
+    src, tgt, _, _ = _pair()
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    plain = match(ps, pt, cfg)
+    filtered = match(ps, pt, cfg.replace("match", pmf=True))
+    assert filtered.bijective and not np.array_equal(filtered.p2p, plain.p2p)  # the filter moved the map
+    (name_plain, map_plain), (name_filtered, map_filtered) = seen
+    assert name_plain == name_filtered
+    np.testing.assert_array_equal(map_filtered, map_plain)
+    np.testing.assert_array_equal(map_plain, plain.p2p)

@@ -66,6 +66,42 @@ def test_assign_rectangular_fills_leftovers():
     np.testing.assert_array_equal(rf.assign(score), [0, 1, 0])
 
 
+def test_assign_pads_rectangular_scores_to_the_rectangular_optimum():
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(3)
+    for n1, n2 in ((40, 43), (43, 40)):
+        score = rng.random((n1, n2))
+        p2p = rf.assign(score)
+        rows, cols = linear_sum_assignment(score, maximize=True)
+        assigned = np.zeros(n2, bool)
+        assigned[cols] = True
+        if n1 >= n2:  # every source vertex has its own target vertex
+            assert len(np.unique(p2p)) == n2
+            assert np.isclose(score[p2p, np.arange(n2)].sum(), score[rows, cols].sum())
+        else:  # n1 of them do; the others take their best-scoring vertex
+            assert len(np.unique(p2p)) == n1
+            best = score.argmax(axis=0)
+            # the optimum's total over its n1 pairs, plus the leftovers at their best
+            total = score[rows, cols].sum() + score[best[~assigned], np.flatnonzero(~assigned)].sum()
+            assert np.isclose(score[p2p, np.arange(n2)].sum(), total)
+
+
+def test_assignment_in_halves_is_a_bijection_exact_when_no_pair_crosses_the_split():
+    rng = np.random.default_rng(4)
+    n = 200
+    x = rng.random((n, 2))
+    perm = rng.permutation(n)  # shape 2 vertex i is shape 1 vertex perm[i]
+    score = np.exp(-((x[:, None] - x[perm][None]) ** 2).sum(-1) / 0.002)
+    f1, f2 = x[:, 0], x[perm, 0]  # the same function on both shapes: the halves agree
+    halves = rf.assign_in_halves(score, f1, f2)
+    np.testing.assert_array_equal(halves, perm)
+    np.testing.assert_array_equal(rf.assign_in_halves(score, f1, f2, threads=2), halves)
+    # a split that disagrees with the map still gives a bijection, only a worse one
+    bad = rf.assign_in_halves(score, f1, rng.random(n))
+    assert sorted(bad) == list(range(n)) and np.mean(bad == perm) < 0.9
+
+
 def test_zoomout_recovers_permutation(iso):
     perm, ph1, ph2, m2 = iso["perm"], iso["ph1"], iso["ph2"], iso["m2"]
     start = noisy(perm, 0.5, len(perm))

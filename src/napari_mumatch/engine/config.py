@@ -123,8 +123,8 @@ class MatchConfig:
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
                       "after the coupled refinement it lowers the accuracy on teeth of different shapes (TEETH mean 6.00 -> "
-                      "6.33), though it helps near-isometric bodies (FAUST 1.91 -> 1.81; docs/benchmarks.md), and costs "
-                      "~0.3 s per pair; turn it on (--pmf) when a bijection is needed.")
+                      "6.34), though it helps near-isometric bodies (FAUST 1.91 -> 1.81; docs/benchmarks.md), and costs "
+                      "~0.1 s per pair (0.3 s with pmf_halves off); turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
                              (0.01, 2.0))
@@ -132,6 +132,11 @@ class MatchConfig:
                                   "(0 = exact): the total score stays within N x this x range of the optimum "
                                   "(measured 1.4e-7 below it at N = 2000) and the assignment is 1.6x faster.",
                                   (0.0, 0.01))
+    pmf_halves: bool = param(True, "Solve the filter's assignment as two halves in parallel, split at the median "
+                             "of the source's first non-constant eigenfunction and of its transfer to the target "
+                             "(an approximation: no pair crosses the split). 3-4x faster than one assignment and as "
+                             "accurate on the benchmarks (FAUST 1.81 both ways, TEETH 6.37 vs 6.34; "
+                             "docs/benchmarks.md); false solves it whole.")
     pmf_samples: int = param(500, "Correspondences used by the filter's kernels (0 = all; fewer is faster).", (0, None))
     input_refine: bool = param(True, "Refine the map at the input files' resolution with their own eigenbases "
                                "(engine/input_refine.py; files up to spectral.input_max_vertices): removes the "

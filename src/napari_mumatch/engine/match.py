@@ -394,6 +394,12 @@ def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> s
     return mc.input_refine_coupled
 
 
+def _pmf_halves(s1: _Shape, s2: _Shape, C):
+    """The functions splitting the filter's assignment in halves: the source's first
+    non-constant eigenfunction and its pull-back to the target through the map ``C``."""
+    return s1.p.evecs[:, : C.shape[1]] @ C[1], s2.p.evecs[:, 1]
+
+
 def _check_memory(source, target, mc, config):
     """Refuse, with what it would need, a pair whose dense steps exceed the memory budget."""
     from .memory import check_budget, estimate_dense_bytes
@@ -429,7 +435,8 @@ def _match(source, target, config, descriptors, warn):
         sig = rf.pmf_sigmas(mc.pmf_iterations, max(0.5, mc.pmf_sigma), mc.pmf_sigma)
         p2p = rf.product_manifold_filter(p2p, target.geodesics, source.geodesics, target.mean_geodesic,
                                          source.mean_geodesic, sig, n_samples=mc.pmf_samples or None,
-                                         resolution=mc.pmf_resolution, threads=match_threads(mc))
+                                         resolution=mc.pmf_resolution, threads=match_threads(mc),
+                                         halves=_pmf_halves(s1, s2, C) if mc.pmf_halves else None)
         timings["pmf"] = time.perf_counter() - t0
         dist = rf.map_distortion(p2p, target.geodesics, source.geodesics, n_samples=mc.distortion_samples,
                                  seed=mc.seed, scale1=target.mean_geodesic, scale2=source.mean_geodesic)
@@ -442,7 +449,9 @@ def _match(source, target, config, descriptors, warn):
                                      target.input_vertices)
     refined = {}
     can_refine = mc.input_refine and source.input_evecs is not None and target.input_evecs is not None
-    mode = _input_refine_mode(chosen_name, p2p, source, target, reflected, mc) if can_refine else "never"
+    # decided on the chosen map as it came from the pipeline, before the filter, so that the
+    # filter (on or off, exact or in halves) does not move a map across the pose threshold
+    mode = _input_refine_mode(chosen_name, chosen[3], source, target, reflected, mc) if can_refine else "never"
     if mode != "never":
         t0 = time.perf_counter()
         if mode == "coupled":

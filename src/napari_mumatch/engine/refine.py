@@ -97,26 +97,54 @@ def assign(score, maximize=True, resolution: float = 0.0):
     p2p_21 : (N2,) int array.  When ``N2 > N1`` the vertices left over by the
         assignment take their best-scoring vertex.
     """
-    if score.shape[0] == score.shape[1]:
-        # lapjv (Jonker-Volgenant) gives the same optimum ~2.5x faster than scipy at N = 2000
-        import lapjv
+    # lapjv (Jonker-Volgenant) gives the same optimum ~2.5x faster than scipy at N = 2000
+    import lapjv
 
-        cost = -score if maximize else score
-        if resolution > 0:
-            low, span = float(cost.min()), float(cost.max() - cost.min())
-            # integers below 2^24 are exact in float32, lapjv's precision
-            cost = np.round((cost - low) / (max(span, 1e-300) * resolution)).astype(np.float32)
-        sol = lapjv.lapjv(cost)[0]
-        rows, cols = np.arange(score.shape[0]), np.asarray(sol)
-        order = np.argsort(cols)
-        rows, cols = rows[order], cols[order]
-    else:
-        from scipy.optimize import linear_sum_assignment  # imported here: 0.3 s, rarely needed
-
-        rows, cols = linear_sum_assignment(score, maximize=maximize)
+    n1, n2 = score.shape
+    cost = -score if maximize else score
+    if resolution > 0:
+        low, span = float(cost.min()), float(cost.max() - cost.min())
+        # integers below 2^24 are exact in float32, lapjv's precision
+        cost = np.round((cost - low) / (max(span, 1e-300) * resolution)).astype(np.float32)
+    if n1 != n2:
+        # lapjv takes square costs: pad with dummy rows or columns of one constant. Every
+        # perfect matching uses the same number of dummies, so the rest is the optimum of the
+        # rectangular problem (scipy's linear_sum_assignment, 3x slower here, solves it directly).
+        n = max(n1, n2)
+        padded = np.full((n, n), cost.max(), dtype=cost.dtype)
+        padded[:n1, :n2] = cost
+        cost = padded
+    cols = np.asarray(lapjv.lapjv(np.ascontiguousarray(cost))[0])[:n1]  # the column of each real row
+    rows = np.flatnonzero(cols < n2)
     best = score.argmax(axis=0) if maximize else score.argmin(axis=0)
     p2p = best.copy()
-    p2p[cols] = rows
+    p2p[cols[rows]] = rows
+    return p2p
+
+
+def assign_in_halves(score, f1, f2, maximize=True, resolution: float = 0.0, threads: int = 1):
+    """:func:`assign` solved as two independent halves, in parallel: the vertices of each
+    shape below and above the median of a function on it (``f1`` on shape 1, ``f2`` on
+    shape 2, e.g. a low eigenfunction of shape 2 and its transfer to shape 1 by the map).
+
+    An approximation: no pair crosses the split. With near-ties everywhere in the filter's
+    smooth scores the exact optimum is not unique either (rounding the costs to 1e-4 already
+    changes 1 % of its pairs); its accuracy is measured in docs/benchmarks.md. Square scores
+    only (else :func:`assign`); the result is a bijection and does not depend on ``threads``.
+    """
+    n1, n2 = score.shape
+    if n1 != n2 or n1 < 4:
+        return assign(score, maximize, resolution)
+    o1, o2 = np.argsort(f1, kind="stable"), np.argsort(f2, kind="stable")
+    h = n1 // 2
+
+    def solve(block):
+        r, c = block
+        return c, r[assign(score[np.ix_(r, c)], maximize, resolution)]
+
+    p2p = np.empty(n2, dtype=np.int64)
+    for c, r in parallel_map(solve, [(o1[:h], o2[:h]), (o1[h:], o2[h:])], threads):
+        p2p[c] = r
     return p2p
 
 
@@ -252,7 +280,7 @@ def pmf_sigmas(n_iter=5, start=0.5, stop=0.3):
 
 def product_manifold_filter(
     p2p_21, geodesics1, geodesics2, mu1, mu2, sigmas=(0.3,), n_samples=None, samples=None, resolution=0.0,
-    threads: int = 1,
+    threads: int = 1, halves=None,
 ):
     """Product manifold filter (eq. 16): kernel density in the product space + assignment.
 
@@ -281,6 +309,9 @@ def product_manifold_filter(
     threads : int
         Threads for the kernels and their product (the assignment itself is serial);
         the result does not depend on it.
+    halves : (f1, f2) functions on the two shapes, optional
+        Solve each assignment in two halves split at their medians (:func:`assign_in_halves`),
+        in parallel; ``None`` solves it whole.
 
     Returns
     -------
@@ -300,7 +331,10 @@ def product_manifold_filter(
             np.matmul(k1[r : r + rows], k2.T, out=score[r : r + rows])
 
         parallel_map(block, range(0, len(k1), rows), threads)
-        p2p = assign(score, maximize=True, resolution=resolution)
+        if halves is None:
+            p2p = assign(score, maximize=True, resolution=resolution)
+        else:
+            p2p = assign_in_halves(score, *halves, maximize=True, resolution=resolution, threads=threads)
     return p2p
 
 
