@@ -235,6 +235,8 @@ def main():
     cfgs = {"ours (full)": cfg}
     if args.variants:
         cfgs["ours, with the filter (--pmf)"] = cfg.replace("match", pmf=True)
+        cfgs["ours, with the filter, one assignment (--pmf, pmf_halves off)"] = cfg.replace("match", pmf=True,
+                                                                                              pmf_halves=False)
         cfgs["ours, map lifted without the input refinement"] = cfg.replace("match", input_refine=False)
         cfgs["ours, input refinement: local polish only"] = cfg.replace("match", input_zoomout=False)
         cfgs["ours, one spectral start per hand (k_second 0, finish_starts 1)"] = cfg.replace(

@@ -123,7 +123,7 @@ class MatchConfig:
                                  "0 = all (slower, rarely better).", (0, None))
     pmf: bool = param(False, "Product manifold filter (section 3.2.3): a bijective, continuous map. Off by default: "
                       "after the coupled refinement it lowers the accuracy on teeth of different shapes (TEETH mean 6.00 -> "
-                      "6.34), though it helps near-isometric bodies (FAUST 1.91 -> 1.81; docs/benchmarks.md), and costs "
+                      "6.37), though it helps near-isometric bodies (FAUST 1.91 -> 1.81; docs/benchmarks.md), and costs "
                       "~0.1 s per pair (0.3 s with pmf_halves off); turn it on (--pmf) when a bijection is needed.")
     pmf_iterations: int = param(1, "Product manifold filter iterations (kernel width shrinking to pmf_sigma).", (1, 20))
     pmf_sigma: float = param(0.3, "Final kernel width of the filter, relative to the mean geodesic distance.",
