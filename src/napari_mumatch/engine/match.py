@@ -199,7 +199,7 @@ def _candidates(s1: _Shape, s2: _Shape, mc, timings: dict):
     """Every start the configuration allows, each refined by ZoomOut: (name, reflected, C, p2p, distortion)."""
     threads = match_threads(mc)
     hands = {"never": [False], "always": [True], "auto": [False, True]}[mc.reflection]
-    # the per-shape caches (orientation operators, samples) are filled before the threads start
+    # the per-shape caches (orientation operators, samples) are filled before the starts run
     sizes = [mc.k] + ([mc.k_second] if mc.k_second and mc.k_second != mc.k else [])
     s1.k_ops = s2.k_ops = max(sizes)
     subsample = mc.zoomout_samples and mc.zoomout_samples < min(s1.p.n_vertices, s2.p.n_vertices)

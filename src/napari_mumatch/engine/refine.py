@@ -86,7 +86,7 @@ def assign(score, maximize=True, resolution: float = 0.0):
         with vertex ``i`` of shape 2.
     maximize : bool
     resolution : float
-        When > 0 (square scores), the costs are rounded to multiples of this fraction of
+        When > 0, the costs are rounded to multiples of this fraction of
         their range before the assignment: the total score is then within
         ``N * resolution * range`` of the optimum. Jonker-Volgenant runs markedly faster
         on such costs (measured on the filter's 2000 x 2000 scores: 1e-4 -> 0.27 s instead
@@ -109,7 +109,8 @@ def assign(score, maximize=True, resolution: float = 0.0):
     if n1 != n2:
         # lapjv takes square costs: pad with dummy rows or columns of one constant. Every
         # perfect matching uses the same number of dummies, so the rest is the optimum of the
-        # rectangular problem (scipy's linear_sum_assignment, 3x slower here, solves it directly).
+        # rectangular problem (scipy's linear_sum_assignment solves that directly, but 2-3x
+        # slower on the filter's scores).
         n = max(n1, n2)
         padded = np.full((n, n), cost.max(), dtype=cost.dtype)
         padded[:n1, :n2] = cost
