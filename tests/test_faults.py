@@ -421,3 +421,30 @@ def test_ctrl_c_on_a_two_worker_batch_prints_one_line(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
     assert lines and lines[-1].startswith("mumatch: interrupted"), err[-2000:]
+
+
+def test_the_sync_cancel_race_of_distributed_is_not_printed(capsys):
+    """distributed's ``sync`` can fail in a callback after Ctrl-C (NameError on 'future'); tornado
+    logs that with a traceback, which must not reach the user. Other callback errors still do."""
+    import logging
+
+    from napari_mumatch.engine.batch import quiet_sync_cancel_race
+
+    quiet_sync_cancel_race()
+    quiet_sync_cancel_race()  # once per process
+    log = logging.getLogger("tornado.application")
+    assert sum(type(f).__name__ == "_SyncCancelRace" for f in log.filters) == 1
+    handler = logging.StreamHandler()
+    log.addHandler(handler)
+    try:
+        for exc in (NameError("cannot access free variable 'future' where it is not associated with a value"),
+                    ValueError("a real failure")):
+            try:
+                raise exc
+            except Exception:
+                log.exception("Exception in callback")
+    finally:
+        log.removeHandler(handler)
+    err = capsys.readouterr().err
+    assert "free variable 'future'" not in err
+    assert "a real failure" in err and "Traceback" in err

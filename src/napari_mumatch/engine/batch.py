@@ -608,12 +608,38 @@ def with_cache_folder(config: Config, out) -> Config:
     return config.replace("cache", folder=str(Path(folder).expanduser().resolve()))
 
 
+class _SyncCancelRace:
+    """A logging filter for one harmless race in distributed's ``sync`` (2026.11).
+
+    When Ctrl-C lands while ``sync`` waits and before the coroutine it scheduled has created
+    its future, ``sync`` schedules a ``cancel`` callback that reads the still unassigned
+    variable: tornado then logs ``NameError: cannot access free variable 'future'`` with a
+    traceback. The interrupt itself is delivered and handled (one line, exit 130); only that
+    record is dropped.
+    """
+
+    def filter(self, record) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (isinstance(exc, NameError) and "'future'" in str(exc))
+
+
+def quiet_sync_cancel_race() -> None:
+    """Install :class:`_SyncCancelRace` on tornado's callback logger (once per process)."""
+    import logging
+
+    log = logging.getLogger("tornado.application")
+    if not any(isinstance(f, _SyncCancelRace) for f in log.filters):
+        log.addFilter(_SyncCancelRace())
+
+
 def make_client(workers: int = 2, scheduler: str | None = None):
     """A Client on ``scheduler``, or on a new LocalCluster of ``workers`` single-threaded worker processes."""
     import logging
 
     import dask
     from distributed import Client, LocalCluster
+
+    quiet_sync_cancel_race()
 
     if scheduler:
         try:
