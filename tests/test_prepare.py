@@ -128,6 +128,14 @@ assert alone and seen[:-1] == alone, (alone, seen)  # the kept-component warning
 assert seen[-1].startswith("pid ") and seen[-1] != "pid %d" % os.getpid(), seen  # another process
 workflows._prepare_collecting = die  # a child that dies: prepared here instead
 same(one, workflows.prepare_pair(src, tgt, cfg.replace("match", threads=2), cache))
+# the warning-giving mesh as the source, which the parent had already prepared when the child
+# died: each warning once, in order (the source is not prepared twice)
+swapped, after_death = [], []
+workflows._prepare_collecting = real
+workflows.prepare_pair(tgt, src, cfg.replace("match", threads=1), cache, swapped.append)
+workflows._prepare_collecting = die
+workflows.prepare_pair(tgt, src, cfg.replace("match", threads=2), cache, after_death.append)
+assert swapped and after_death == swapped, (swapped, after_death)
 print("OK")
 """
 

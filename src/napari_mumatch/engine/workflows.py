@@ -140,7 +140,7 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
     child process while this one prepares the source (1.25 s for both, measured in one
     process; docs/benchmarks.md). Without fork, with other threads running, or with
     ``match.threads`` 1 (batch workers), two threads or one are used as before; a child that
-    dies (e.g. out of memory) is replaced by preparing here. Results are identical either way.
+    dies (e.g. out of memory) is replaced by preparing its mesh here. Results are identical either way.
     """
     from concurrent.futures.process import BrokenProcessPool
 
@@ -153,6 +153,7 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
+        first = None
         try:
             with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
                 child = pool.submit(_prepare_collecting, target, config, cache)
@@ -162,7 +163,8 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
                 (warn or (lambda m: None))(message)
             return first, second
         except BrokenProcessPool:
-            pass
+            if first is not None:  # the source is done (and its warnings given): only the target again
+                return first, prepare(target, config, cache=cache, warn=warn)
     # on threads, the second starts with its input eigenbasis, so that the two GIL-bound
     # eigensolvers run beside the other one's GIL-free stages instead of at the same time
     return tuple(parallel_map(lambda job: prepare(job[0], config, cache=cache, warn=warn, input_basis_first=job[1]),
