@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from _common import machine, need_shared, table
 
-from napari_mumatch.engine import batch
+from napari_mumatch.engine import batch, cluster
 from napari_mumatch.engine.config import Config
 from napari_mumatch.engine.mesh_io import read_mesh, write_mesh
 from napari_mumatch.engine.mesh import Mesh
@@ -122,7 +122,7 @@ def run(folder: Path, spec, workers: int, cfg: Config, resume: bool) -> dict:
 
     out = Path(tempfile.mkdtemp(prefix=f"mumatch-batch-{workers}w-"))
     t0 = time.perf_counter()
-    client = batch.make_client(workers)
+    client = cluster.make_client(workers)
     t_start = time.perf_counter() - t0
     try:
         sampler = RssSampler(client.run(os.getpid).values())
@@ -138,7 +138,7 @@ def run(folder: Path, spec, workers: int, cfg: Config, resume: bool) -> dict:
             row.update({"resume s": time.perf_counter() - t2, "resume skipped": again.skipped})
         maxrss = list(client.run(peak_rss_mb).values())
     finally:
-        batch.close_client(client)
+        cluster.close_client(client)
     m = res.manifest
     prep = [e.get("prepare_time", 0.0) for e in m["inputs"].values()]
     pair = [e["time"] or 0.0 for e in m["pairs"].values()]

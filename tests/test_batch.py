@@ -18,7 +18,7 @@ import pytest
 pytest.importorskip("distributed")
 
 from napari_mumatch.cli import main  # noqa: E402
-from napari_mumatch.engine import batch  # noqa: E402
+from napari_mumatch.engine import batch, cluster, folder_lock  # noqa: E402
 from napari_mumatch.engine.config import load_config  # noqa: E402
 from napari_mumatch.engine.correspondence import read_csv  # noqa: E402
 from napari_mumatch.engine.errors import CancelledError, MumatchError  # noqa: E402
@@ -44,9 +44,9 @@ AXES = {"a": (1.0, 0.7, 0.5), "b": (1.0, 0.75, 0.45), "c": (1.1, 0.7, 0.5), "d":
 
 @pytest.fixture(scope="module")
 def client():
-    c = batch.make_client(2)
+    c = cluster.make_client(2)
     yield c
-    batch.close_client(c)
+    cluster.close_client(c)
 
 
 def make_folder(root: Path, names="abc") -> tuple[Path, Path]:
@@ -243,21 +243,21 @@ def test_in_process_run_equals_dask_and_can_be_stopped(tmp_path, client):
 
 def test_output_lock_is_exclusive_and_named(tmp_path):
     out = tmp_path / "out"
-    with batch.OutputLock(out):
-        info = batch.read_lock(out)
-        assert info["pid"] == os.getpid() and batch.lock_holder_alive(info) is True
+    with folder_lock.OutputLock(out):
+        info = folder_lock.read_lock(out)
+        assert info["pid"] == os.getpid() and folder_lock.lock_holder_alive(info) is True
         with pytest.raises(MumatchError, match=rf"in use by another mumatch run \(.*, pid {os.getpid()} on "):
-            with batch.OutputLock(out):
+            with folder_lock.OutputLock(out):
                 pass
         # the refusal names the holder's command, whichever mumatch command holds the lock
-        (out / batch.LOCK).write_text(json.dumps({**info, "command": "/usr/local/bin/mumatch analyze teeth -o res"}))
+        (out / folder_lock.LOCK).write_text(json.dumps({**info, "command": "/usr/local/bin/mumatch analyze teeth -o res"}))
         with pytest.raises(MumatchError, match=r"in use by another mumatch run \(mumatch analyze teeth -o res, pid "):
-            with batch.OutputLock(out):
+            with folder_lock.OutputLock(out):
                 pass
     assert not out.exists()  # nothing was written: no lock file, no empty folder
-    assert batch.lock_holder_alive({"host": "elsewhere", "pid": 1}) is None
+    assert folder_lock.lock_holder_alive({"host": "elsewhere", "pid": 1}) is None
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    assert batch.lock_holder_alive({"host": __import__("socket").gethostname(), "pid": int(dead.stdout)}) is False
+    assert folder_lock.lock_holder_alive({"host": __import__("socket").gethostname(), "pid": int(dead.stdout)}) is False
 
 
 def test_worker_settings(client):

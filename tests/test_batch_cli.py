@@ -10,7 +10,7 @@ pytest.importorskip("distributed")
 torch = pytest.importorskip("torch")
 
 from napari_mumatch.cli import main  # noqa: E402
-from napari_mumatch.engine import batch  # noqa: E402
+from napari_mumatch.engine import batch, cluster  # noqa: E402
 from napari_mumatch.engine.config import DFMConfig, load_config  # noqa: E402
 from napari_mumatch.engine.dfm import DFMModel, descriptor_settings, save_model  # noqa: E402
 
@@ -19,9 +19,9 @@ from .test_batch import make_folder  # noqa: E402
 
 @pytest.fixture(scope="module")
 def client():
-    c = batch.make_client(2)
+    c = cluster.make_client(2)
     yield c
-    batch.close_client(c)
+    cluster.close_client(c)
 
 
 def run_cli(*args) -> int:
@@ -80,7 +80,7 @@ def test_dashboard_address(tmp_path, client, capsys):
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("dask dashboard: "))
     port = client.scheduler_info()["services"]["dashboard"]
     assert re.fullmatch(rf"dask dashboard: http://[\w.\-]+:{port}/status", line)
-    note = batch.dashboard_address(client)  # this process's own cluster: says when bokeh is missing
+    note = cluster.dashboard_address(client)  # this process's own cluster: says when bokeh is missing
     try:
         import bokeh  # noqa: F401
         assert note == client.dashboard_link

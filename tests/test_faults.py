@@ -428,7 +428,7 @@ def test_the_sync_cancel_race_of_distributed_is_not_printed(capsys):
     logs that with a traceback, which must not reach the user. Other callback errors still do."""
     import logging
 
-    from napari_mumatch.engine.batch import quiet_sync_cancel_race
+    from napari_mumatch.engine.cluster import quiet_sync_cancel_race
 
     quiet_sync_cancel_race()
     quiet_sync_cancel_race()  # once per process

@@ -247,7 +247,8 @@ def cmd_demo(args):
 
 def cmd_batch(args):
     """Match many pairs of meshes on a dask cluster, resuming from OUT/manifest.json."""
-    from .engine import batch
+    from .engine import batch, cluster
+    from .engine.folder_lock import OutputLock
 
     if args.status:
         return _batch_status(args.status)
@@ -274,17 +275,17 @@ def cmd_batch(args):
         failures += event == "failed"
         bar.update(1, postfix=f"{failures} failed" if failures else None)
 
-    with batch.OutputLock(args.output) as lock:  # before starting a cluster: a second run fails at once
-        client = batch.make_client(args.workers, args.scheduler)
+    with OutputLock(args.output) as lock:  # before starting a cluster: a second run fails at once
+        client = cluster.make_client(args.workers, args.scheduler)
         try:
             if args.dashboard:
-                say(args, f"dask dashboard: {batch.dashboard_address(client)}")
+                say(args, f"dask dashboard: {cluster.dashboard_address(client)}")
             result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
                                      force=args.force, progress=progress, lock=lock)
         finally:
             if bar is not None:
                 bar.close()
-            batch.close_client(client)
+            cluster.close_client(client)
     failed = [e for e in result.manifest["pairs"].values() if e["status"] == "failed"]
     for e in failed:
         print(f"  failed {e['source']} -> {e['target']}: {e['message']}", file=sys.stderr)

@@ -21,6 +21,7 @@ from . import batch as bt
 from .config import Config
 from .distortions import DISTORTION_ALL_MAX, composed_distortions, distortion_mode, matched_distortions
 from .errors import MumatchError
+from .folder_lock import OutputLock
 from .groups import group_members, group_statistics, groups_from_pattern, read_groups_csv, resolve_groups
 from .matchset import MatchSet, match_reference, superimpose
 
@@ -87,7 +88,7 @@ def analyze_folder(folder, reference: str, out, config: Config | None = None, gr
     group_of = resolve_groups(names, groups, pattern)
     distortion = distortion_mode(distortion, len(names))
     report.check_outputs(out, OUTPUT_NAMES, force)
-    with bt.OutputLock(out):  # one run at a time writes OUT (and its pairs), as for mumatch batch
+    with OutputLock(out):  # one run at a time writes OUT (and its pairs), as for mumatch batch
         return _analyze(folder, reference, out, config, names, group_of, n_permutations, seed, n_modes, mode_sd,
                         progress, distortion, reuse, rematch, figures, warn)
 
@@ -273,7 +274,7 @@ def analyze_internal(container_folder, internal_folder, reference: str, out, con
     names = [n for n in containers if n in internals]
     group_of = resolve_groups(names, groups, pattern)
     report.check_outputs(out, ("stats.json", "report.md", "mean_internal.ply"), force)
-    with bt.OutputLock(out):
+    with OutputLock(out):
         ms = match_reference(container_folder, reference, out, config, reuse, False, progress)
         return _internal(ms, internals, containers, names, reference, out, group_of, n_control, n_permutations,
                          seed, icp, progress, figures, warn)

@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import socket
-import sys
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -34,16 +33,15 @@ import numpy as np
 from .atomic import atomic_path, write_text
 from .config import Config, config_from_dict
 from .errors import CancelledError, MumatchError
+from .folder_lock import OutputLock, describe_lock, lock_holder_alive, read_lock
 
 MANIFEST = "manifest.json"
-LOCK = ".lock"
 RUNNING = ".running"  # suffix of the marker a worker keeps beside a pair's outputs while computing it
 MANIFEST_FORMAT = 1
 # Sections that do not change a correspondence (grooming runs before, the cache only stores).
 _KEY_EXCLUDED_SECTIONS = ("groom", "cache")
 _KEY_EXCLUDED_MATCH = ("threads",)
 MANIFEST_INTERVAL = 1.0  # s between manifest rewrites (each costs ~0.1-0.3 s at 10,000 pairs)
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 # --- inputs and pairs -----------------------------------------------------------------------------
@@ -360,145 +358,6 @@ def status_counts(manifest: dict) -> dict[str, int]:
     return counts
 
 
-# --- one run per output folder -------------------------------------------------------------------
-
-
-def _process_start(pid: int) -> float | None:
-    """A process's start time (s since the epoch), None when there is no such process."""
-    import psutil  # a dependency of distributed
-
-    try:
-        return psutil.Process(pid).create_time()
-    except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
-        return None
-
-
-def lock_holder_alive(info: dict) -> bool | None:
-    """True if the run described by a lock file's ``info`` still runs, False if not, None when it
-    ran on another host (it cannot be checked from here)."""
-    if info.get("host") != socket.gethostname():
-        return None
-    started = _process_start(int(info.get("pid", -1)))
-    return started is not None and abs(started - float(info.get("process_start", started))) < 1.0
-
-
-def describe_lock(info: dict) -> str:
-    return (f"pid {info.get('pid', '?')} on {info.get('host', '?')}, started {info.get('started', '?')}: "
-            f"{info.get('command', '?')}")
-
-
-def read_lock(out: str | os.PathLike) -> dict | None:
-    """The contents of ``OUT/.lock`` (who runs or last ran there), None when there is none."""
-    try:
-        info = json.loads((Path(out) / LOCK).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return info if isinstance(info, dict) else None
-
-
-class OutputLock:
-    """Exclusive use of an output folder by one run, through ``OUT/.lock``.
-
-    On Linux/macOS the file is held with ``fcntl.flock``, which the kernel releases when the
-    process dies (even by ``kill -9``), so a lock is never stale; elsewhere it is created with
-    ``O_CREAT | O_EXCL`` and one left by a process that no longer runs on this host is taken over.
-    The file records the holder (pid, host, start time, command) for the other run's error
-    message and ``--status``. (Not the ``filelock`` package: it neither records nor names the holder.)
-
-    Parameters
-    ----------
-    out : path
-        The output folder (created if missing).
-    warn : callable(str), optional
-        Told when the lock of a run that is gone is taken over (default: print to stderr).
-    """
-
-    def __init__(self, out, warn=None):
-        self.path = Path(out) / LOCK
-        self.warn = warn or (lambda msg: print(f"mumatch: {msg}", file=sys.stderr))
-        self._fd = None
-        self.token = ""
-
-    def __enter__(self) -> "OutputLock":
-        self._made = not self.path.parent.exists()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - Windows
-            fcntl = None
-        self._flocked = fcntl is not None
-        old = self._flock(fcntl) if fcntl else self._exclusive()
-        if old:
-            self.warn(f"taking over the lock of {self.path.parent}: the run that held it is gone "
-                      f"({describe_lock(old)}).")
-        start = _process_start(os.getpid())
-        self.token = os.urandom(8).hex()
-        info = {"run": self.token, "pid": os.getpid(), "host": socket.gethostname(),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "process_start": start if start is not None else time.time(), "command": " ".join(sys.argv)}
-        os.ftruncate(self._fd, 0)
-        os.lseek(self._fd, 0, os.SEEK_SET)
-        os.write(self._fd, json.dumps(info).encode())
-        return self
-
-    def _busy(self, info: dict | None) -> MumatchError:
-        """The refusal naming the holder's command (batch, analyze, internal, ...), pid, host and start."""
-        if info:
-            words = str(info.get("command") or "?").split()
-            exe = Path(words[0]) if words else Path()
-            if exe.name == "mumatch" or (exe.parent.name == "napari_mumatch" and exe.name in ("cli.py", "__main__.py")):
-                words[0] = "mumatch"  # the console script, or python -m napari_mumatch(.cli)
-            cmd = " ".join(words)
-            cmd = cmd if len(cmd) <= 160 else cmd[:157] + "..."
-            who = f"{cmd}, pid {info.get('pid', '?')} on {info.get('host', '?')}, started {info.get('started', '?')}"
-        else:
-            who = "holder unknown"
-        return MumatchError(f"{self.path.parent} is in use by another mumatch run ({who}); wait for it to end, "
-                            "or write to another output folder.")
-
-    def _flock(self, fcntl) -> dict | None:
-        while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                raise self._busy(read_lock(self.path.parent)) from None
-            try:  # the previous holder may have unlinked the file between our open and flock
-                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                self._fd = fd
-                return read_lock(self.path.parent)  # left behind by a killed run
-            os.close(fd)
-
-    def _exclusive(self) -> dict | None:  # pragma: no cover - where fcntl is missing
-        for _ in range(2):
-            try:
-                self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
-                return None
-            except FileExistsError:
-                old = read_lock(self.path.parent)
-                if not old or lock_holder_alive(old) is not False:
-                    raise self._busy(old) from None
-                self.path.unlink(missing_ok=True)
-                self.warn(f"taking over the lock of {self.path.parent}: the run that held it is gone "
-                          f"({describe_lock(old)}).")
-        raise self._busy(read_lock(self.path.parent))
-
-    def __exit__(self, *exc) -> None:
-        if self._fd is not None:
-            if self._flocked:
-                self.path.unlink(missing_ok=True)  # while still holding it: see the inode check in _flock
-            os.close(self._fd)
-            if not self._flocked:  # pragma: no cover - Windows cannot remove an open file
-                self.path.unlink(missing_ok=True)
-            self._fd = None
-            if self._made and not any(self.path.parent.iterdir()):
-                self.path.parent.rmdir()  # a run refused before writing anything leaves no empty folder
-
-
 def status_report(out: str | os.PathLike) -> list[str]:
     """Lines describing an output folder: pair counts (done, running, failed, pending), the run in
     progress if any, and every failure with its message (``mumatch batch --status``)."""
@@ -608,77 +467,6 @@ def with_cache_folder(config: Config, out) -> Config:
     return config.replace("cache", folder=str(Path(folder).expanduser().resolve()))
 
 
-class _SyncCancelRace:
-    """A logging filter for one harmless race in distributed's ``sync`` (2026.11).
-
-    When Ctrl-C lands while ``sync`` waits and before the coroutine it scheduled has created
-    its future, ``sync`` schedules a ``cancel`` callback that reads the still unassigned
-    variable: tornado then logs ``NameError: cannot access free variable 'future'`` with a
-    traceback. The interrupt itself is delivered and handled (one line, exit 130); only that
-    record is dropped.
-    """
-
-    def filter(self, record) -> bool:
-        exc = record.exc_info[1] if record.exc_info else None
-        return not (isinstance(exc, NameError) and "'future'" in str(exc))
-
-
-def quiet_sync_cancel_race() -> None:
-    """Install :class:`_SyncCancelRace` on tornado's callback logger (once per process)."""
-    import logging
-
-    log = logging.getLogger("tornado.application")
-    if not any(isinstance(f, _SyncCancelRace) for f in log.filters):
-        log.addFilter(_SyncCancelRace())
-
-
-def make_client(workers: int = 2, scheduler: str | None = None):
-    """A Client on ``scheduler``, or on a new LocalCluster of ``workers`` single-threaded worker processes."""
-    import logging
-
-    import dask
-    from distributed import Client, LocalCluster
-
-    quiet_sync_cancel_race()
-
-    if scheduler:
-        try:
-            return Client(scheduler, timeout="20s")
-        except OSError as exc:
-            raise MumatchError(f"cannot connect to the dask scheduler at {scheduler}: {exc}.") from None
-    if workers < 1:
-        raise MumatchError(f"--workers must be at least 1, got {workers}.")
-    # ":0": a free port (the scheduler's HTTP server starts even with the dashboard off, and 8787 may be taken).
-    # BLAS/OpenMP read these at import, before the nanny's env is applied: pre-spawn-environ sets them first.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": dict(WORKER_ENV)}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
-                               dashboard_address=":0", silence_logs=logging.ERROR)
-    client = Client(cluster)
-    client._mumatch_owns_cluster = True  # close the cluster with the client
-    from .dask_plugins import IgnoreInterrupts
-
-    client.register_plugin(IgnoreInterrupts())  # Ctrl-C is the main process's to handle
-    return client
-
-
-def dashboard_address(client) -> str:
-    """The dask dashboard's address, with a note when this process's own cluster cannot serve it."""
-    link = client.dashboard_link
-    if getattr(client, "_mumatch_owns_cluster", False):
-        try:
-            import bokeh  # noqa: F401  (the dashboard's web pages need it)
-        except ImportError:
-            return f"{link} (not served: pip install 'bokeh>=3.1' to see it)"
-    return link
-
-
-def close_client(client) -> None:
-    cluster = client.cluster if getattr(client, "_mumatch_owns_cluster", False) else None
-    client.close()
-    if cluster is not None:
-        cluster.close()
-
-
 @dataclass
 class BatchEvent:
     """What :func:`iter_batch` yields: ``kind`` is ``"start"``, ``"prepared"``, ``"done"`` or ``"failed"``.
@@ -717,7 +505,7 @@ def iter_batch(folder, out, pairs_spec, config: Config | None = None, client=Non
         ``("reference", NAME)``, ``("all", None)`` or ``("csv", PATH)``.
     config : Config, optional
     client : distributed.Client, optional
-        Where tasks run (see :func:`make_client`). None runs every task here, one after the
+        Where tasks run (see :func:`.cluster.make_client`). None runs every task here, one after the
         other, in the calling thread (no dask needed; BLAS uses its usual threads).
     model : path, optional
         A deep functional maps model (``mumatch train``) replacing the HKS/WKS descriptors.

@@ -1,6 +1,6 @@
-"""Dask worker plugins for the clusters that :func:`.batch.make_client` starts itself.
+"""Dask worker plugins for the clusters that :func:`.cluster.make_client` starts itself.
 
-Kept apart from :mod:`.batch` so that importing the engine never imports ``distributed``.
+Kept apart from :mod:`.cluster` so that importing the engine never imports ``distributed``.
 """
 
 from __future__ import annotations
