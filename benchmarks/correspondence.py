@@ -4,6 +4,11 @@ with reflections allowed.
 
     python benchmarks/correspondence.py [--teeth] [--faust] [--max-pairs K] [--methods ours,pyfm,icp]
         [--variants]  # also the ablation rows (no PMF, no kernel refinement)
+        [--curves DIR]  # also DIR/<set>_cumulative.png and DIR/<set>_errors.npz (every point's error)
+
+Besides the summary table, each data set gets a cumulative error table: the fraction of
+landmarks (TEETH) or ground-truth points (FAUST) whose error is within each threshold, one
+row per method, all from the same run.
 
 Errors follow ../shared/data/README.md: geodesic distance on the target between the
 mapped point and the ground truth, divided by sqrt(area of the target), x100.
@@ -18,6 +23,7 @@ import sys
 import itertools
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import yaml
@@ -163,7 +169,55 @@ def summarise(name, errs, rows, extra=""):
         "<=0.10": float(np.mean(e <= 0.10)), "<=0.25": float(np.mean(e <= 0.25)),
         "match_s_median": float(np.median([r["match_s"] for r in rows])),
         "prep_s_median": float(np.median([r["prep_s"] for r in rows])), **({"flipped": extra} if extra != "" else {}),
+        "_errors": e,
     }
+
+
+CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.10, 0.125, 0.15, 0.20, 0.25, 0.30)
+
+
+def cumulative_table(results) -> str:
+    """Fraction of points with error <= t, one row per method, one column per threshold t."""
+    rows = [{"method": r["method"], **{f"<={t:g}": float(np.mean(r["_errors"] <= t)) for t in CURVE_THRESHOLDS}}
+            for r in results]
+    return table(rows)
+
+
+def write_curves(results, folder, name, title) -> None:
+    """``<name>_cumulative.png`` (cumulative error curves) and ``<name>_errors.npz`` in ``folder``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from napari_mumatch.engine.atomic import atomic_path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    t = np.linspace(0, 0.3, 301)
+    fig, ax = plt.subplots(figsize=(5.2, 3.6), dpi=100)
+    for r in results:
+        e = np.sort(r["_errors"])
+        ax.plot(t, np.searchsorted(e, t, side="right") / len(e), label=f"{r['method']} ({r['mean_x100']:.2f})")
+    ax.set(xlabel="geodesic error / sqrt(area)", ylabel="fraction of points within", xlim=(0, 0.3), ylim=(0, 1),
+           title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6.5, loc="lower right", title="method (mean x100)", title_fontsize=7)
+    fig.tight_layout()
+    with atomic_path(folder / f"{name}_cumulative.png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    with atomic_path(folder / f"{name}_errors.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **{r["method"]: r["_errors"] for r in results})
+
+
+def report(results, title, name, curves) -> None:
+    print(table([{k: v for k, v in r.items() if not k.startswith("_")} for r in results]), "\n", flush=True)
+    print(f"Cumulative errors ({title}):\n\n{cumulative_table(results)}\n", flush=True)
+    if curves:
+        write_curves(results, curves, name, title)
+        print(f"curves: {Path(curves) / (name + '_cumulative.png')}\n", flush=True)
 
 
 def bench_teeth(methods, max_pairs, cfgs, cache):
@@ -184,7 +238,7 @@ def bench_teeth(methods, max_pairs, cfgs, cache):
                 print(f"  {label} {a}->{b} ({kind}): {100 * errs[-1].mean():.2f} in {info['match_s']:.2f} s"
                       f"{' reflected' if info['reflected'] is True else ''}", file=sys.stderr, flush=True)
             out.append(summarise(label, errs, rows))
-            print(table([out[-1]]), flush=True)
+            print(table([{k: v for k, v in out[-1].items() if not k.startswith("_")}]), flush=True)
     return out
 
 
@@ -210,7 +264,7 @@ def bench_faust(methods, max_pairs, cfgs, cache):
                 errs.append(e)
                 rows.append(info)
             out.append(summarise(label, errs, rows, extra=flips))
-            print(table([out[-1]]), flush=True)
+            print(table([{k: v for k, v in out[-1].items() if not k.startswith("_")}]), flush=True)
     return out
 
 
@@ -224,6 +278,8 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a configuration value of every 'ours' row (YAML value), e.g. match.w_dcomm=1")
     ap.add_argument("--only", default="", help="|-separated variant labels to keep (e.g. 'ours (full),ours, no PMF')")
+    ap.add_argument("--curves", default="", metavar="DIR",
+                    help="write cumulative error curves (PNG) and every point's error (NPZ) into DIR")
     args = ap.parse_args()
     if not (args.teeth or args.faust):
         args.teeth = args.faust = True
@@ -262,10 +318,10 @@ def main():
         cache = Cache(tmp)
         if args.teeth:
             print("## TEETH (16 landmarks; within-family pairs + as many cross-family pairs)\n")
-            print(table(bench_teeth(methods, args.max_pairs, cfgs, cache)), "\n", flush=True)
+            report(bench_teeth(methods, args.max_pairs, cfgs, cache), "TEETH landmarks", "teeth", args.curves)
         if args.faust:
             print("## FAUST (dense ground truth, 45 pairs; flipped = closer to the left-right mirrored truth)\n")
-            print(table(bench_faust(methods, args.max_pairs, cfgs, cache)), "\n", flush=True)
+            report(bench_faust(methods, args.max_pairs, cfgs, cache), "FAUST dense", "faust", args.curves)
 
 
 if __name__ == "__main__":
