@@ -5,7 +5,7 @@ import pytest
 
 from napari_mumatch.engine.cache import Cache
 from napari_mumatch.engine.config import Config
-from napari_mumatch.engine.input_refine import input_basis, local_polish
+from napari_mumatch.engine.input_refine import input_basis, local_polish, local_zoomout, refine_input_map
 from napari_mumatch.engine.match import match
 from napari_mumatch.engine.mesh import Mesh
 from napari_mumatch.engine.prepare import prepare
@@ -47,7 +47,7 @@ def test_refinement_at_input_resolution_beats_the_lifted_map(cfg, isometric_pair
     lifted = match(ps, pt, cfg.replace("match", input_refine=False))
     refined = match(ps, pt, cfg)
     e0, e1 = _error(tgt, lifted.input_map, truth).mean(), _error(tgt, refined.input_map, truth).mean()
-    assert lifted.input_refined == {} and refined.input_refined["polish"]
+    assert lifted.input_refined == {} and refined.input_refined["sharpen"]
     # the lifted map is quantised to 400 resampled vertices; the refined one is not
     assert e1 < 0.6 * e0, (e0, e1)
     assert np.mean(refined.input_map == truth) > 3 * np.mean(lifted.input_map == truth)
@@ -88,7 +88,7 @@ def test_input_zoomout_is_kept_only_when_it_lowers_the_distortion(cfg, isometric
     ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
     start = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
     values = iter([before, after])
-    mc = cfg.replace("match", input_refine_neighbours=0).match  # the zoomout step alone
+    mc = cfg.replace("match", input_refine_neighbours=0, input_sharpen_neighbours=0).match  # the zoomout step alone
     out, info = refine_input_map(start, ps, pt, mc, lambda q: next(values))
     assert info == {"zoomout": kept, "polish": False}
     assert np.array_equal(out, start) != kept
@@ -104,7 +104,7 @@ def test_unused_vertices_are_left_out(cfg, isometric_pair):
     ps, pt = prepare(src2, cfg, cache=cache), prepare(tgt2, cfg, cache=cache)
     lifted = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
     refined = match(ps, pt, cfg)
-    assert refined.input_refined["polish"]
+    assert refined.input_refined["sharpen"]
     assert refined.input_map[-1] == lifted[-1]
     assert not np.any(refined.input_map[:-1] == tgt.n_vertices)
     assert _error(tgt, refined.input_map[:-1], truth).mean() < 0.6 * _error(tgt, lifted[:-1], truth).mean()
@@ -124,3 +124,59 @@ def test_coupled_refinement_at_input_resolution_removes_the_quantisation(cfg, is
     e0, e1 = _error(tgt, lifted[:-1], truth).mean(), _error(tgt, out[:-1], truth).mean()
     assert out[-1] == lifted[-1]
     assert e1 < 0.6 * e0, (e0, e1)
+
+
+def _shifted_truth(tgt, truth):
+    """The true map with every image moved to its nearest other vertex, and the vertex spacing."""
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(tgt.vertices).query(tgt.vertices[truth], k=2)
+    return nn[:, 1], np.linalg.norm(tgt.vertices[nn[:, 1]] - tgt.vertices[nn[:, 0]], axis=1).max()
+
+
+def test_local_zoomout_brings_images_back_without_moving_them_far(isometric_pair):
+    from scipy.spatial import cKDTree
+
+    src, tgt, truth = isometric_pair
+    e_s, m_s = input_basis(src.vertices, src.faces, 40)
+    e_t, _ = input_basis(tgt.vertices, tgt.faces, 40)
+    start, spacing = _shifted_truth(tgt, truth)
+    neighbours = cKDTree(tgt.vertices).query(tgt.vertices, k=12)[1]
+    out = local_zoomout(start, neighbours, e_t, e_s, m_s, 10, 40, step=10)
+    hops = len(range(10, 40, 10)) + 1  # each size moves an image at most to one of its 12 nearest
+    assert np.linalg.norm(tgt.vertices[out] - tgt.vertices[start], axis=1).max() <= 2.5 * hops * spacing
+    assert np.mean(out == truth) > 0.8 > 0.05 > np.mean(start == truth)
+    assert _error(tgt, out, truth).mean() < 0.3 * _error(tgt, start, truth).mean()
+
+
+@pytest.mark.parametrize("limits, distortions, kept", [
+    ((0.03, 1.2), (1.0, 1.1), True),
+    ((0.03, 1.2), (1.0, 1.3), False),  # distorts more than the limit
+    ((0.0, 1.2), None, False),  # moves more than the limit: the distortion is not even measured
+])
+def test_sharpening_is_kept_only_when_the_map_moves_and_distorts_little(cfg, isometric_pair, limits, distortions,
+                                                                         kept):
+    src, tgt, truth = isometric_pair
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    start, _ = _shifted_truth(tgt, truth)
+    values = iter(distortions or ())
+    mc = cfg.replace("match", input_zoomout=False, input_refine_neighbours=0, input_sharpen_max_move=limits[0],
+                     input_sharpen_max_distortion=limits[1]).match  # the sharpening step alone
+    out, info = refine_input_map(start, ps, pt, mc, lambda q: next(values))
+    assert info == {"zoomout": False, "polish": False, "sharpen": kept}
+    assert next(values, None) is None  # both distortions (before, after) were read, or none
+    if kept:
+        assert _error(tgt, out, truth).mean() < 0.5 * _error(tgt, start, truth).mean()
+    else:
+        assert np.array_equal(out, start)
+
+
+def test_sharpening_improves_the_refined_map(cfg, isometric_pair):
+    src, tgt, truth = isometric_pair
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    off = match(ps, pt, cfg.replace("match", input_sharpen_neighbours=0))
+    on = match(ps, pt, cfg)
+    assert on.input_refined["sharpen"] and "sharpen" not in off.input_refined
+    assert _error(tgt, on.input_map, truth).mean() < 0.9 * _error(tgt, off.input_map, truth).mean()

@@ -159,9 +159,25 @@ class MatchConfig:
                                     (1, 50))
     input_zoomout_samples: int = param(2000, "Input refinement: input vertices (those nearest to the resampled "
                                        "ones) used by ZoomOut's intermediate maps; 0 = all (slower).", (0, None))
-    input_refine_neighbours: int = param(16, "Input refinement: each image moves to the nearby vertex (among this "
-                                         "many nearest in space) with the closest spectral embedding; 0 or 1 = off.",
-                                         (0, 256))
+    input_refine_neighbours: int = param(0, "Input refinement: a local polish, each image moved to the nearby "
+                                         "vertex (among this many nearest in space) with the closest spectral "
+                                         "embedding at k_max, 3 times; 0 or 1 = off. Off by default: the sharpening "
+                                         "below does more (16 before a 64-neighbour sharpening: FAUST 1.775 vs 1.777, "
+                                         "TEETH 5.99 vs 6.00, for 0.06 s more per pair).", (0, 256))
+    input_sharpen_neighbours: int = param(
+        32, "Input refinement, step 3 (after the polish, if on; not for maps from the coupled refinement): ZoomOut again "
+        "from k to k_max with each image chosen among this many target vertices nearest to its current one, kept when "
+        "the map moves and distorts little (the two limits below); it sharpens maps that are right but quantised "
+        "(FAUST mean 1.91 -> 1.79, TEETH 6.00 -> 6.03; 64 neighbours: 1.78 and 6.00 but 0.07 s more per pair; "
+        "docs/benchmarks.md). 0 or 1 = off.", (0, 256))
+    input_sharpen_step: int = param(10, "Input refinement, step 3: ZoomOut increment of the basis size per "
+                                    "iteration.", (1, 100))
+    input_sharpen_max_move: float = param(
+        0.03, "Input refinement, step 3: kept only when the images move by at most this on average (relative to "
+        "sqrt(target area)).", (0.0, None))
+    input_sharpen_max_distortion: float = param(
+        1.2, "Input refinement, step 3: kept only when the map's distortion grows by at most this factor.",
+        (0.0, None))
     reflection: str = param("auto", "Match the target as a mirror image: auto (decide by extrinsic fits), "
                             "never, always.",
                             choices=("auto", "never", "always"))

@@ -19,10 +19,17 @@ it in two ways:
    among the ``match.input_refine_neighbours`` nearest in space to its current
    image, whose spectral embedding (the functional map of the current map, size
    ``k_max``) is closest. A few iterations; it cannot move a point far, so it is
-   always applied.
+   not gated. Off by default: step 3 does more.
+3. **Sharpening** (:func:`local_zoomout`): ZoomOut once more from ``match.k`` to
+   ``k_max``, each point map searched only among the ``match.input_sharpen_neighbours``
+   target vertices nearest to the current image. Kept when the images move little
+   on average and the distortion does not grow much (``match.input_sharpen_max_move``,
+   ``match.input_sharpen_max_distortion``): a map that is right but quantised is
+   sharpened (FAUST), one that slides towards another intrinsic optimum (teeth of
+   different families) moves far and is left as it was.
 
-Maps that come from the extrinsically coupled refinement get neither step by
-default (``match.input_refine_coupled``, see :func:`.match.match`): both moved
+Maps that come from the extrinsically coupled refinement get none of these steps by
+default (``match.input_refine_coupled``, see :func:`.match.match`): they moved
 these fits away from the TEETH landmarks, and the distortion could not tell a
 better map from a worse one. :func:`coupled_input_map` runs the last stage of the
 coupled refinement again at the files' resolution instead, unless the map fits no
@@ -118,6 +125,42 @@ def local_polish(p2p_21, vertices1, evecs1, evecs2, mass2, k: int, neighbours: i
     return p2p
 
 
+def local_zoomout(p2p_21, neighbours1, evecs1, evecs2, mass2, k0: int, k_max: int, step: int = 10):
+    """ZoomOut (k0 -> k_max) whose point maps look only near the current images.
+
+    At each size the functional map of the current map is computed, and each source
+    vertex takes, among ``neighbours1[image]`` (the target vertices nearest to its
+    current image, the image included), the one whose spectral embedding is closest.
+    A map that is already right but quantised is sharpened this way without the
+    global search of :func:`.refine.zoomout`, which on non-isometric pairs sends
+    whole regions elsewhere and costs ~5x more at 5000 vertices.
+
+    Parameters
+    ----------
+    p2p_21 : (N2,) int array
+        Shape 2 (source) -> shape 1 (target).
+    neighbours1 : (N1, K) int array
+        For each target vertex, its K nearest target vertices (the vertex first).
+    evecs1, evecs2 : mass-orthonormal bases with at least ``k_max`` columns.
+    mass2 : (N2,) source vertex areas.
+    """
+    p2p = np.array(p2p_21, dtype=np.int64)
+    rows = np.arange(len(p2p))
+    for k in list(range(k0, k_max, step)) + [k_max]:
+        C = rf.fmap_from_pointmap(p2p, evecs1[:, :k], evecs2[:, :k], mass2)
+        emb1 = (evecs1[:, :k] @ C.T).astype(np.float32)
+        q = np.asarray(evecs2[:, :k], np.float32)
+        sq = np.einsum("ij,ij->i", emb1, emb1)
+        cand = neighbours1[p2p]
+        # |a - b|^2 without |b|^2, one neighbour column at a time: a (N2, K, k) gather would
+        # be ~60 MB per step. (Row blocks on two threads, and reused buffers, were measured: no faster.)
+        d = np.empty(cand.shape, np.float32)
+        for j in range(cand.shape[1]):
+            d[:, j] = sq[cand[:, j]] - 2 * np.einsum("ik,ik->i", emb1[cand[:, j]], q)
+        p2p = cand[rows, d.argmin(1)]
+    return p2p
+
+
 def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1, gate: bool = False):
     """Refine ``input_map`` (source file -> target file) with the input bases of both meshes.
 
@@ -172,11 +215,31 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
     if mc.input_refine_neighbours > 1:
         current = local_polish(current, v1, e1, e2, m2, k_max, mc.input_refine_neighbours)
         info["polish"] = True
+    if mc.input_sharpen_neighbours > 1:
+        current, info["sharpen"] = _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of,
+                                            float(np.sqrt(target.input_mass.sum())), threads)
     if gate:
         info["gate"] = [lifted, distortion_of(current)]
         if info["gate"][1] > lifted:
             return out, {"zoomout": False, "polish": False, "gate": info["gate"]}
     return full(current), info
+
+
+def _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of, scale, threads):
+    """Step 3 of :func:`refine_input_map`: :func:`local_zoomout`, kept when the distortion rises by at
+    most ``mc.input_sharpen_max_distortion`` and the images move by at most
+    ``mc.input_sharpen_max_move`` x sqrt(target area) on average (a sharpened map moves little;
+    a map that slides to another intrinsic optimum moves far and distorts more)."""
+    n = min(mc.input_sharpen_neighbours, len(v1))
+    neighbours = cKDTree(v1).query(v1, k=n, workers=threads)[1].reshape(len(v1), n)
+    z = local_zoomout(current, neighbours, e1, e2, m2, k0, k_max, mc.input_sharpen_step)
+    move = float(np.linalg.norm(v1[z] - v1[current], axis=1).mean()) / scale
+    if move > mc.input_sharpen_max_move:
+        return current, False
+    before = distortion_of(current)
+    if distortion_of(z) > mc.input_sharpen_max_distortion * before:
+        return current, False
+    return z, True
 
 
 def _used_current(input_map, source, target):
