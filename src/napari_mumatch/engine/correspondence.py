@@ -46,7 +46,7 @@ class Correspondence:
         True when ``p2p`` is a permutation (after the product manifold filter).
     input_refined : dict
         Which steps of the refinement at the files' resolution were kept
-        (``{"zoomout": bool, "polish": bool}``, plus ``"gate": [before, after]`` distortions
+        (``{"zoomout": bool, "polish": bool, "sharpen": bool}``, plus ``"gate": [before, after]`` distortions
         when it was gated; ``{"coupled": True}`` for a coupled map refined by its own last
         stage; empty when it did not run).
     """

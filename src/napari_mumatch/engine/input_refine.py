@@ -221,7 +221,7 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
     if gate:
         info["gate"] = [lifted, distortion_of(current)]
         if info["gate"][1] > lifted:
-            return out, {"zoomout": False, "polish": False, "gate": info["gate"]}
+            return out, {"zoomout": False, "polish": False, "sharpen": False, "gate": info["gate"]}
     return full(current), info
 
 

@@ -379,7 +379,7 @@ def _choose_hand(best: dict, residuals: dict, source, target, mc, cands=()):
 
 def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> str:
     """How the chosen map is refined at the files' resolution: ``"always"`` (intrinsically:
-    ZoomOut and the local polish), ``"gated"``, ``"coupled"`` or ``"never"``.
+    ZoomOut, the local polish if on, the sharpening), ``"gated"``, ``"coupled"`` or ``"never"``.
 
     An extrinsically coupled map is not refined intrinsically by default: that pulls it back
     towards the intrinsic optimum, which on non-isometric pairs (teeth of different families)
