@@ -6,7 +6,7 @@ resampled meshes and lifted to the ~5000-vertex files, already has a mean error
 of 1.1 (x100, docs/benchmarks.md). This step removes that floor. Each input mesh
 gets its own Laplace-Beltrami eigenbasis (computed once, in the preparation, for
 files up to ``spectral.input_max_vertices``), and the lifted map is refined with
-it in two ways:
+it in up to three steps:
 
 1. **ZoomOut again at input resolution** from a small basis (``match.k``) to
    ``match.k_max``, started from the lifted map. Kept only when it does not raise
