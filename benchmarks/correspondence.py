@@ -173,6 +173,11 @@ def summarise(name, errs, rows, extra=""):
     }
 
 
+def _shown(row: dict) -> dict:
+    """A summary row without its private columns (``_errors``)."""
+    return {k: v for k, v in row.items() if not k.startswith("_")}
+
+
 CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.10, 0.125, 0.15, 0.20, 0.25, 0.30)
 
 
@@ -213,7 +218,7 @@ def write_curves(results, folder, name, title) -> None:
 
 
 def report(results, title, name, curves) -> None:
-    print(table([{k: v for k, v in r.items() if not k.startswith("_")} for r in results]), "\n", flush=True)
+    print(table([_shown(r) for r in results]), "\n", flush=True)
     print(f"Cumulative errors ({title}):\n\n{cumulative_table(results)}\n", flush=True)
     if curves:
         write_curves(results, curves, name, title)
@@ -238,7 +243,7 @@ def bench_teeth(methods, max_pairs, cfgs, cache):
                 print(f"  {label} {a}->{b} ({kind}): {100 * errs[-1].mean():.2f} in {info['match_s']:.2f} s"
                       f"{' reflected' if info['reflected'] is True else ''}", file=sys.stderr, flush=True)
             out.append(summarise(label, errs, rows))
-            print(table([{k: v for k, v in out[-1].items() if not k.startswith("_")}]), flush=True)
+            print(table([_shown(out[-1])]), flush=True)
     return out
 
 
@@ -264,7 +269,7 @@ def bench_faust(methods, max_pairs, cfgs, cache):
                 errs.append(e)
                 rows.append(info)
             out.append(summarise(label, errs, rows, extra=flips))
-            print(table([{k: v for k, v in out[-1].items() if not k.startswith("_")}]), flush=True)
+            print(table([_shown(out[-1])]), flush=True)
     return out
 
 

@@ -103,25 +103,41 @@ def _samples(p, used, n: int):
     return idx
 
 
-def local_polish(p2p_21, vertices1, evecs1, evecs2, mass2, k: int, neighbours: int = 16, iterations: int = 3):
+def neighbour_graph(vertices, n: int, threads: int = 1):
+    """``(N, n)`` indices of each vertex's ``n`` nearest vertices in space (itself first)."""
+    n = min(n, len(vertices))
+    return cKDTree(vertices).query(vertices, k=n, workers=threads)[1].reshape(len(vertices), n)
+
+
+def _closest_in_embedding(p2p, graph1, evecs1, evecs2, mass2, k: int):
+    """One step of :func:`local_polish` and :func:`local_zoomout`: the functional map of ``p2p`` at
+    size ``k``, then each source vertex takes, among ``graph1[p2p]`` (the target vertices nearest
+    to its current image), the one whose spectral embedding is closest."""
+    C = rf.fmap_from_pointmap(p2p, evecs1[:, :k], evecs2[:, :k], mass2)
+    emb1 = (evecs1[:, :k] @ C.T).astype(np.float32)
+    q = np.asarray(evecs2[:, :k], np.float32)
+    sq = np.einsum("ij,ij->i", emb1, emb1)
+    cand = graph1[p2p]
+    # |a - b|^2 without |b|^2, one neighbour column at a time: a (N2, K, k) gather would be
+    # ~60 MB per step. (Row blocks on two threads, and reused buffers, were measured: no faster.)
+    d = np.empty(cand.shape, np.float32)
+    for j in range(cand.shape[1]):
+        d[:, j] = sq[cand[:, j]] - 2 * np.einsum("ik,ik->i", emb1[cand[:, j]], q)
+    return cand[np.arange(len(p2p)), d.argmin(1)]
+
+
+def local_polish(p2p_21, vertices1, evecs1, evecs2, mass2, k: int, neighbours: int = 16, iterations: int = 3,
+                 threads: int = 1):
     """Move each image to the spatially nearby vertex with the closest spectral embedding.
 
     ``p2p_21`` maps shape 2 (source) to shape 1 (target); ``evecs`` are mass-orthonormal
-    bases of the two meshes, ``mass2`` the source's vertex areas.
+    bases of the two meshes, ``mass2`` the source's vertex areas. ``iterations`` steps at
+    size ``k``, each among the ``neighbours`` target vertices nearest to the current image.
     """
     p2p = np.array(p2p_21, dtype=np.int64)
-    tree = cKDTree(np.asarray(vertices1))
-    neighbours = min(neighbours, len(vertices1))
-    e1, e2 = evecs1[:, :k], evecs2[:, :k]
-    q = np.asarray(e2, np.float32)
-    rows = np.arange(len(p2p))
+    graph = neighbour_graph(np.asarray(vertices1), neighbours, threads)
     for _ in range(iterations):
-        C = rf.fmap_from_pointmap(p2p, e1, e2, mass2)
-        emb1 = (e1 @ C.T).astype(np.float32)
-        _, cand = tree.query(np.asarray(vertices1)[p2p], k=neighbours, workers=-1)
-        # |a - b|^2 without |b|^2 (the same for every candidate of a row)
-        d = np.einsum("ij,ij->i", emb1, emb1)[cand] - 2 * np.einsum("ijk,ik->ij", emb1[cand], q)
-        p2p = cand[rows, d.argmin(1)]
+        p2p = _closest_in_embedding(p2p, graph, evecs1, evecs2, mass2, k)
     return p2p
 
 
@@ -140,24 +156,13 @@ def local_zoomout(p2p_21, neighbours1, evecs1, evecs2, mass2, k0: int, k_max: in
     p2p_21 : (N2,) int array
         Shape 2 (source) -> shape 1 (target).
     neighbours1 : (N1, K) int array
-        For each target vertex, its K nearest target vertices (the vertex first).
+        For each target vertex, its K nearest target vertices (:func:`neighbour_graph`).
     evecs1, evecs2 : mass-orthonormal bases with at least ``k_max`` columns.
     mass2 : (N2,) source vertex areas.
     """
     p2p = np.array(p2p_21, dtype=np.int64)
-    rows = np.arange(len(p2p))
     for k in list(range(k0, k_max, step)) + [k_max]:
-        C = rf.fmap_from_pointmap(p2p, evecs1[:, :k], evecs2[:, :k], mass2)
-        emb1 = (evecs1[:, :k] @ C.T).astype(np.float32)
-        q = np.asarray(evecs2[:, :k], np.float32)
-        sq = np.einsum("ij,ij->i", emb1, emb1)
-        cand = neighbours1[p2p]
-        # |a - b|^2 without |b|^2, one neighbour column at a time: a (N2, K, k) gather would
-        # be ~60 MB per step. (Row blocks on two threads, and reused buffers, were measured: no faster.)
-        d = np.empty(cand.shape, np.float32)
-        for j in range(cand.shape[1]):
-            d[:, j] = sq[cand[:, j]] - 2 * np.einsum("ik,ik->i", emb1[cand[:, j]], q)
-        p2p = cand[rows, d.argmin(1)]
+        p2p = _closest_in_embedding(p2p, neighbours1, evecs1, evecs2, mass2, k)
     return p2p
 
 
@@ -203,6 +208,7 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
         return float(distortion(to_resampled(full(p2p_used), source.provenance, target.provenance)))
 
     lifted = distortion_of(current) if mc.input_zoomout or gate else None
+    known = lifted  # the distortion of `current` when already measured, else None
     if mc.input_zoomout:
         C = rf.fmap_from_pointmap(current, e1[:, :k0], e2[:, :k0], m2)
         sub = None
@@ -210,13 +216,14 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
             sub = (_samples(target, used1, mc.input_zoomout_samples), _samples(source, used2, mc.input_zoomout_samples))
         _, zoomed = rf.zoomout(C, e1, e2, m2, k_max, mc.input_zoomout_step, subsample=sub, return_all=True,
                                threads=threads)
-        if distortion_of(zoomed) <= lifted:
-            current, info["zoomout"] = zoomed, True
+        d_zoomed = distortion_of(zoomed)
+        if d_zoomed <= lifted:
+            current, known, info["zoomout"] = zoomed, d_zoomed, True
     if mc.input_refine_neighbours > 1:
-        current = local_polish(current, v1, e1, e2, m2, k_max, mc.input_refine_neighbours)
-        info["polish"] = True
+        current = local_polish(current, v1, e1, e2, m2, k_max, mc.input_refine_neighbours, threads=threads)
+        known, info["polish"] = None, True
     if mc.input_sharpen_neighbours > 1:
-        current, info["sharpen"] = _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of,
+        current, info["sharpen"] = _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of, known,
                                             float(np.sqrt(target.input_mass.sum())), threads)
     if gate:
         info["gate"] = [lifted, distortion_of(current)]
@@ -225,18 +232,18 @@ def refine_input_map(input_map, source, target, mc, distortion, threads: int = 1
     return full(current), info
 
 
-def _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of, scale, threads):
+def _sharpen(current, v1, e1, e2, m2, k0, k_max, mc, distortion_of, known, scale, threads):
     """Step 3 of :func:`refine_input_map`: :func:`local_zoomout`, kept when the distortion rises by at
     most ``mc.input_sharpen_max_distortion`` and the images move by at most
     ``mc.input_sharpen_max_move`` x sqrt(target area) on average (a sharpened map moves little;
-    a map that slides to another intrinsic optimum moves far and distorts more)."""
-    n = min(mc.input_sharpen_neighbours, len(v1))
-    neighbours = cKDTree(v1).query(v1, k=n, workers=threads)[1].reshape(len(v1), n)
-    z = local_zoomout(current, neighbours, e1, e2, m2, k0, k_max, mc.input_sharpen_step)
+    a map that slides to another intrinsic optimum moves far and distorts more). ``known`` is
+    the distortion of ``current`` when the earlier steps measured it."""
+    graph = neighbour_graph(v1, mc.input_sharpen_neighbours, threads)
+    z = local_zoomout(current, graph, e1, e2, m2, k0, k_max, mc.input_sharpen_step)
     move = float(np.linalg.norm(v1[z] - v1[current], axis=1).mean()) / scale
     if move > mc.input_sharpen_max_move:
         return current, False
-    before = distortion_of(current)
+    before = distortion_of(current) if known is None else known
     if distortion_of(z) > mc.input_sharpen_max_distortion * before:
         return current, False
     return z, True
