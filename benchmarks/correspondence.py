@@ -5,6 +5,13 @@ with reflections allowed.
     python benchmarks/correspondence.py [--teeth] [--faust] [--max-pairs K] [--methods ours,pyfm,icp]
         [--variants]  # also the ablation rows (no PMF, no kernel refinement)
         [--curves DIR]  # also DIR/<set>_cumulative.png and DIR/<set>_errors.npz (every point's error)
+        [--collection DIR]  # also every pair of the set matched as 'mumatch batch --all-pairs' does
+                            # (outputs kept in DIR/<set>, resumable), then 'mumatch consistency'
+
+With --collection (method "collection"), two more rows: the maps of the batch of all pairs, and
+the same maps after the consistency check (engine/consistency.py), which compares each map
+with its compositions through the other specimens. TEETH then matches all 666 pairs of the 37
+teeth (about 15-20 minutes on 2 cores), FAUST its 45 pairs.
 
 Besides the summary table, each data set gets a cumulative error table: the fraction of
 landmarks (TEETH) or ground-truth points (FAUST) whose error is within each threshold, one
@@ -101,6 +108,43 @@ def run_ours(a_path, b_path, cfg, cache):
     corr = match(pa, pb, cfg)
     t2 = time.perf_counter()
     return corr.input_map, {"prep_s": t1 - t0, "match_s": t2 - t1, "reflected": corr.reflected}
+
+
+def run_collection(folder, out, cfg):
+    """Every pair of ``folder`` matched in process as ``mumatch batch --all-pairs`` does (resuming from
+    ``out``), then checked by ``mumatch consistency``. Returns ``(batch maps, consistent maps, times, replaced)``."""
+    from napari_mumatch.engine import batch
+    from napari_mumatch.engine.workflows import consistency_of_batch
+
+    t0 = time.perf_counter()
+    result = batch.run_batch(folder, out, ("all", None), cfg)
+    print(f"  collection: {result.done} pairs matched, {result.skipped} reused, {result.failed} failed in "
+          f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    res = consistency_of_batch(out, Path(out) / "consistent", cfg, force=True)
+    print(f"  consistency: {len(res.replaced)} maps replaced in {time.perf_counter() - t0:.0f} s: "
+          + ", ".join(f"{s}->{t} ({res.deviation[(s, t)]:.3f})" for s, t in res.replaced), file=sys.stderr, flush=True)
+    stored = batch.load_results(out, result.manifest)
+    pairs = {(e["source"], e["target"]): n for n, e in result.manifest["pairs"].items()}
+    direct = {pair: stored[n].input_map for pair, n in pairs.items()}
+    times = {pair: result.manifest["pairs"][n]["time"] for pair, n in pairs.items()}
+    return direct, res.maps, times, res.replaced
+
+
+def collection_rows(folder, out, cfg, pairs, score, count_flips=False):
+    """The two summary rows of the collection method; ``score(a, b, p2p) -> (errors, flipped)``."""
+    direct, consistent, times, replaced = run_collection(folder, out, cfg)
+    rows = []
+    for label, maps in (("ours, batch of all pairs (mumatch batch --all-pairs)", direct),
+                        (f"ours + consistency (mumatch consistency: {len(replaced)} maps replaced)", consistent)):
+        errs, flips = [], 0
+        for a, b, _ in pairs:
+            e, flipped = score(a, b, maps[(a, b)])
+            errs.append(e)
+            flips += int(flipped)
+        info = [{"match_s": times[(a, b)], "prep_s": 0.0} for a, b, _ in pairs]
+        rows.append(summarise(label, errs, info, extra=flips if count_flips else ""))
+    return rows
 
 
 def run_pyfm(a_path, b_path, state):
@@ -225,11 +269,16 @@ def report(results, title, name, curves) -> None:
         print(f"curves: {Path(curves) / (name + '_cumulative.png')}\n", flush=True)
 
 
-def bench_teeth(methods, max_pairs, cfgs, cache):
+def bench_teeth(methods, max_pairs, cfgs, cache, collection=""):
     pairs, paths, lm = teeth_pairs()
     pairs = pairs[:max_pairs] if max_pairs else pairs
     ev = Evaluator(paths)
     out = []
+    if collection:
+        out += collection_rows(need_shared("teeth") / "meshes", Path(collection) / "teeth", cfgs["ours (full)"], pairs,
+                               lambda a, b, p2p: (ev.errors(b, p2p[lm[a]], lm[b]), False))
+        for r in out:
+            print(table([_shown(r)]), flush=True)
     for method in methods:
         for label, cfg in (cfgs.items() if method == "ours" else [(method, None)]):
             errs, rows = [], []
@@ -247,11 +296,20 @@ def bench_teeth(methods, max_pairs, cfgs, cache):
     return out
 
 
-def bench_faust(methods, max_pairs, cfgs, cache):
+def bench_faust(methods, max_pairs, cfgs, cache, collection=""):
     pairs, paths, gt, sym = faust_pairs()
     pairs = pairs[:max_pairs] if max_pairs else pairs
     ev = Evaluator(paths)
     out = []
+    if collection:
+        def score(a, b, p2p):
+            e = ev.errors(b, p2p[gt[a]], gt[b])
+            return e, ev.errors(b, p2p[gt[a]], sym[b]).mean() < e.mean()
+
+        out += collection_rows(need_shared("faust_5k") / "meshes", Path(collection) / "faust", cfgs["ours (full)"],
+                               pairs, score, count_flips=True)
+        for r in out:
+            print(table([_shown(r)]), flush=True)
     for method in methods:
         for label, cfg in (cfgs.items() if method == "ours" else [(method, None)]):
             errs, rows, flips = [], [], 0
@@ -283,6 +341,9 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a configuration value of every 'ours' row (YAML value), e.g. match.w_dcomm=1")
     ap.add_argument("--only", default="", help="|-separated variant labels to keep (e.g. 'ours (full),ours, no PMF')")
+    ap.add_argument("--collection", default="", metavar="DIR",
+                    help="also match every pair of the set as 'mumatch batch --all-pairs' (outputs in DIR/<set>, "
+                    "resumable) and check the maps with 'mumatch consistency'")
     ap.add_argument("--curves", default="", metavar="DIR",
                     help="write cumulative error curves (PNG) and every point's error (NPZ) into DIR")
     args = ap.parse_args()
@@ -317,16 +378,16 @@ def main():
     if args.only:
         keep = set(args.only.split("|"))
         cfgs = {k: v for k, v in cfgs.items() if k in keep}
-    methods = args.methods.split(",")
+    methods = [m for m in args.methods.split(",") if m and m != "none"]  # "none": only --collection
     print(f"machine: {machine()}\n")
     with tempfile.TemporaryDirectory() as tmp:
         cache = Cache(tmp)
         if args.teeth:
             print("## TEETH (16 landmarks; within-family pairs + as many cross-family pairs)\n")
-            report(bench_teeth(methods, args.max_pairs, cfgs, cache), "TEETH landmarks", "teeth", args.curves)
+            report(bench_teeth(methods, args.max_pairs, cfgs, cache, args.collection), "TEETH landmarks", "teeth", args.curves)
         if args.faust:
             print("## FAUST (dense ground truth, 45 pairs; flipped = closer to the left-right mirrored truth)\n")
-            report(bench_faust(methods, args.max_pairs, cfgs, cache), "FAUST dense", "faust", args.curves)
+            report(bench_faust(methods, args.max_pairs, cfgs, cache, args.collection), "FAUST dense", "faust", args.curves)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,12 @@ included).
     python benchmarks/speed.py [--pairs 8] [--vertices 2000] [--no-pyfm]
 
 TEETH pairs (the first within-family ones), ~5000-vertex .off files.
+
+Before the cold commands, the package's modules are byte-compiled (``compileall``), as
+``pip install`` does and as the first run of an editable install does on a normal machine.
+Sandboxes that set ``PYTHONDONTWRITEBYTECODE`` never write those files, so every command
+there would recompile the package's sources (about 0.3 s here); that is a property of the
+sandbox, not of a cold command.
 """
 
 from __future__ import annotations
@@ -29,6 +35,15 @@ from napari_mumatch.engine.mesh_io import read_mesh
 from napari_mumatch.engine.prepare import prepare
 
 
+def compile_package() -> None:
+    """Byte-compile napari_mumatch's modules where they are installed (no-op when up to date)."""
+    import compileall
+
+    import napari_mumatch
+
+    compileall.compile_dir(str(Path(napari_mumatch.__file__).parent), quiet=1)
+
+
 def cold_command(a, b, vertices, tmp, *extra):
     out = Path(tmp) / "m.csv"
     t0 = time.perf_counter()
@@ -50,6 +65,7 @@ def main():
                 "warm, one thread (as in batch workers)": cfg.replace("match", threads=1)}
     rows = {k: [] for k in (*variants, "cold command (defaults)", "cold command --pmf", "pyFM")}
     stages = []
+    compile_package()
     with tempfile.TemporaryDirectory() as tmp:
         cache = Cache(Path(tmp) / "cache")
         for a, b, _ in pairs:

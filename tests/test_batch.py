@@ -229,7 +229,11 @@ def test_in_process_run_equals_dask_and_can_be_stopped(tmp_path, client):
         m = batch.read_manifest(out)
         assert [e["status"] for e in m["pairs"].values()].count("done") == 1
         # A cancelled dask task may still run: it writes nothing once its run is over, or, if it was
-        # already writing, complete stamped outputs that the rerun takes as done (recovered).
+        # already writing, complete stamped outputs that the rerun takes as done (recovered). Such a
+        # task keeps its .running marker until it returns: wait for it before looking for partial files.
+        deadline = time.monotonic() + 60
+        while list((out / "pairs").glob(".*.running")) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert not (out / ".lock").exists() and not list((out / "pairs").glob(".*.part*"))
         again = batch.run_batch(folder, out, ("reference", "a"), cfg, client=c)
         assert again.failed == 0 and again.done + again.skipped == 2
@@ -335,3 +339,46 @@ def test_resume_after_sigkill(tmp_path, client):
             assert a.with_suffix(ext).read_bytes() == b.with_suffix(ext).read_bytes()
     assert json.loads((out / "manifest.json").read_text())["pairs"]["a__b"]["key"] == \
         clean.manifest["pairs"]["a__b"]["key"]
+
+
+def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
+    """``mumatch consistency`` on a batch of all pairs whose stored maps are set to known ones."""
+    from scipy.spatial import cKDTree
+
+    folder, cfg_file = make_folder(tmp_path, "abcd")
+    out = tmp_path / "out"
+    assert main(["consistency", str(out)]) == 2
+    assert "not a 'mumatch batch' output" in capsys.readouterr().err
+    result = batch.run_batch(folder, out, ("all", None), load_config(cfg_file))
+    assert result.done == 6
+    # the samples share their vertex order: the true map is the identity; a__c gets the x-mirror
+    v = ellipsoid_mesh(AXES["a"], 3).vertices
+    mirror = cKDTree(v).query(v * (-1, 1, 1))[1]
+    for name, e in result.manifest["pairs"].items():
+        with np.load(out / e["npz"]) as z:
+            arrays = dict(z)
+        arrays["input_map"] = mirror if name == "a__c" else np.arange(len(v))
+        with open(out / e["npz"], "wb") as fh:
+            np.savez(fh, **arrays)
+    assert main(["consistency", str(out), "--intermediates", "2"]) == 0
+    said = capsys.readouterr().out
+    assert "replaced 1" in said and "replaced a -> c" in said
+    dest = out / "consistent"
+    rows = {(r["source"], r["target"]): r for r in csv_rows(dest / "report.csv")}
+    assert len(rows) == 6 and rows[("a", "c")]["replaced"] == "1" and float(rows[("a", "c")]["deviation"]) > 0.3
+    assert all(r["replaced"] == "0" and float(r["deviation"]) == 0 for p, r in rows.items() if p != ("a", "c"))
+    for name in ("a__b", "a__c", "c__d"):
+        src, tgt = read_csv(dest / f"{name}.csv")
+        np.testing.assert_array_equal(src, np.arange(len(v)))
+        np.testing.assert_array_equal(tgt, np.arange(len(v)))  # a__c recovered exactly
+    before = (dest / "report.csv").read_bytes()
+    assert main(["consistency", str(out)]) == 2  # no overwrite without --force
+    assert "already exists" in capsys.readouterr().err and (dest / "report.csv").read_bytes() == before
+    assert main(["consistency", str(out), "--force", "-q"]) == 0
+
+
+def csv_rows(path):
+    import csv
+
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))

@@ -1,4 +1,4 @@
-"""``mumatch analyze``, ``mumatch morph`` and ``mumatch internal``: shape analysis from the command line.
+"""``mumatch analyze``, ``morph``, ``internal`` and ``consistency``: shape analysis from the command line.
 
 Thin wrappers around :mod:`.engine.analysis`; :func:`register` adds the
 subcommands to the parser built in :mod:`.cli` (same conventions: progress bars on
@@ -107,6 +107,30 @@ def cmd_internal(args):
     return 0
 
 
+def cmd_consistency(args):
+    """Check the maps of a finished 'mumatch batch' against their compositions through other specimens."""
+    from .cli import _config, say
+    from .engine.workflows import consistency_of_batch
+
+    t0 = time.perf_counter()
+    cfg = _config(args)
+    values = {k: v for k, v in (("intermediates", args.intermediates), ("gate", args.gate)) if v is not None}
+    if values:
+        cfg = cfg.replace("consistency", **values)
+    res = _run(args, lambda progress: consistency_of_batch(args.batch, args.output, cfg, force=args.force,
+                                                           progress=lambda d, n: progress("checking maps", d, n)))
+    dest = args.output or str(Path(args.batch) / "consistent")
+    unchecked = sum(d != d for d in res.deviation.values())
+    say(args, f"checked {len(res.maps) - unchecked} maps in {time.perf_counter() - t0:.1f} s, replaced "
+        f"{len(res.replaced)} -> {dest}")
+    for s, t in res.replaced:
+        say(args, f"  replaced {s} -> {t} (it lay {res.deviation[(s, t)]:.3f} sqrt(area) from its consensus)")
+    if unchecked:
+        _note(f"{unchecked} of {len(res.maps)} maps had fewer than 2 specimens linked to both ends and were kept "
+              f"as they are; match every pair ('mumatch batch DIR -o OUT --all-pairs') to check them all.")
+    return 0
+
+
 def _group_options(s):
     g = s.add_mutually_exclusive_group()
     g.add_argument("--groups", metavar="GROUPS.csv", help="CSV with columns specimen,group (file stems)")
@@ -119,7 +143,7 @@ def _group_options(s):
 
 
 def register(sub, common) -> None:
-    """Add ``analyze``, ``morph`` and ``internal`` to the subparsers ``sub`` (``common`` adds the shared options)."""
+    """Add ``analyze``, ``morph``, ``internal`` and ``consistency`` to the subparsers ``sub`` (``common`` adds the shared options)."""
     import argparse
 
     s = sub.add_parser(
@@ -176,3 +200,21 @@ def register(sub, common) -> None:
     s.add_argument("--vertices", type=int, metavar="N", help="resample the containers to N vertices (default 2000)")
     common(s)
     s.set_defaults(func=cmd_internal)
+
+    s = sub.add_parser(
+        "consistency", help="check the maps of a batch against each other; replace the ones that disagree",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Every map A -> B of the batch output BATCH_OUT is compared with its compositions A -> C -> B\n"
+        "through the K specimens C best matched to both ends; a map further than GATE x sqrt(area) from the\n"
+        "per-vertex consensus (medoid) of itself and those compositions is replaced by the consensus.\n"
+        "Writes OUT/<source>__<target>.csv for every pair (the batch's CSV format) and OUT/report.csv\n"
+        "(source,target,deviation,replaced,intermediates). Needs a batch of all pairs (--all-pairs).\n"
+        "See docs/batch.md.")
+    s.add_argument("batch", metavar="BATCH_OUT", help="output folder of 'mumatch batch'")
+    s.add_argument("-o", "--output", metavar="OUT", help="output folder (default BATCH_OUT/consistent)")
+    s.add_argument("--intermediates", type=int, metavar="K",
+                   help="compositions compared with each map (default consistency.intermediates, 8)")
+    s.add_argument("--gate", type=float, metavar="GATE",
+                   help="replace maps further than GATE x sqrt(area) from their consensus (default 0.05)")
+    common(s)
+    s.set_defaults(func=cmd_consistency)

@@ -38,8 +38,9 @@ from .folder_lock import OutputLock, describe_lock, lock_holder_alive, read_lock
 MANIFEST = "manifest.json"
 RUNNING = ".running"  # suffix of the marker a worker keeps beside a pair's outputs while computing it
 MANIFEST_FORMAT = 1
-# Sections that do not change a correspondence (grooming runs before, the cache only stores).
-_KEY_EXCLUDED_SECTIONS = ("groom", "cache")
+# Sections that do not change a correspondence (grooming runs before, the cache only stores,
+# the consistency check runs after).
+_KEY_EXCLUDED_SECTIONS = ("groom", "cache", "consistency")
 _KEY_EXCLUDED_MATCH = ("threads",)
 MANIFEST_INTERVAL = 1.0  # s between manifest rewrites (each costs ~0.1-0.3 s at 10,000 pairs)
 
@@ -168,7 +169,7 @@ def package_versions() -> dict[str, str]:
 
 
 def result_params(config: Config | dict) -> dict:
-    """The part of the configuration a correspondence depends on (not ``groom`` nor ``cache``)."""
+    """The part of the configuration a correspondence depends on (not ``groom``, ``cache`` nor ``consistency``)."""
     c = config.to_dict() if isinstance(config, Config) else dict(config)
     c = {k: v for k, v in c.items() if k not in _KEY_EXCLUDED_SECTIONS}
     if isinstance(c.get("match"), dict):  # threads change the speed, not the result

@@ -229,6 +229,18 @@ class DFMConfig:
 
 
 @dataclass
+class ConsistencyConfig:
+    """Maps of a matched collection checked against each other (``mumatch consistency``)."""
+
+    intermediates: int = param(8, "Compositions A -> C -> B compared with each map A -> B: the specimens C whose two "
+                               "legs have the lowest summed distortion.", (2, 10000))
+    gate: float = param(0.05, "A map is replaced by the per-vertex consensus (medoid) of itself and its compositions "
+                        "when it lies further than this from it, on average, in units of sqrt(area of the target) "
+                        "(TEETH: 0.05 replaces 3 of 54 maps, the mean error 6.03 -> 5.08; docs/benchmarks.md).",
+                        (0.0, 100.0))
+
+
+@dataclass
 class CacheConfig:
     """On-disk cache of prepared meshes."""
 
@@ -256,6 +268,7 @@ class Config:
     descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     dfm: DFMConfig = field(default_factory=DFMConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     cache: CacheConfig = field(default_factory=CacheConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
 

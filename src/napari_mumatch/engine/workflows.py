@@ -169,3 +169,66 @@ def prepare_pair(source, target, config: Config, cache, warn=None):
     # eigensolvers run beside the other one's GIL-free stages instead of at the same time
     return tuple(parallel_map(lambda job: prepare(job[0], config, cache=cache, warn=warn, input_basis_first=job[1]),
                               ((source, False), (target, True)), threads))
+
+
+CONSISTENCY_COLUMNS = ["source", "target", "deviation", "replaced", "intermediates"]
+
+
+def consistency_of_batch(out, dest=None, config: Config | None = None, force: bool = False, progress=None):
+    """Check the maps of a finished ``mumatch batch`` against each other and write the result.
+
+    Reads every done pair of the batch folder ``out`` and the meshes they were computed from,
+    runs :func:`.consistency.consistent_maps` (options in ``config.consistency``) and writes to
+    ``dest`` (default ``out/consistent``) one correspondence CSV per pair, in the batch's file
+    names (the consensus where it replaced the map, else the map as stored), and
+    ``report.csv`` with each pair's deviation from its consensus. Existing files are not
+    overwritten without ``force``; every file is written atomically. The batch folder is
+    locked while it is read. Returns the :class:`.consistency.ConsistencyResult`.
+    """
+    import numpy as np
+
+    from . import batch as bt
+    from .consistency import consistent_maps
+    from .correspondence import write_csv as write_corr_csv
+    from .folder_lock import OutputLock
+    from .mesh import surface_area
+    from .mesh_io import read_mesh
+
+    config = config or Config()
+    out = Path(out)
+    with OutputLock(out):
+        manifest = bt.read_manifest(out)
+        if manifest is None:
+            raise MumatchError(f"{out}: not a 'mumatch batch' output (no manifest.json); run "
+                               f"'mumatch batch DIR -o {out} --all-pairs' first.")
+        done = {n: e for n, e in manifest["pairs"].items() if e["status"] == "done"}
+        if not done:
+            raise MumatchError(f"{out}: the batch has no finished pair; run or resume it first.")
+        meshes = {}
+        for name in sorted({e[k] for e in done.values() for k in ("source", "target")}):
+            info = manifest["inputs"][name]
+            if not Path(info["file"]).is_file() or bt.file_sha256(info["file"]) != info["sha256"]:
+                raise MumatchError(f"{info['file']}: missing or changed since the batch ran; the stored maps no "
+                                   f"longer apply to it (rerun the batch).")
+            meshes[name] = read_mesh(info["file"])
+        results = bt.load_results(out, {"pairs": done})
+    dest = Path(dest) if dest is not None else out / "consistent"
+    names = {(e["source"], e["target"]): n for n, e in done.items()}
+    targets = [dest / f"{n}.csv" for n in names.values()] + [dest / "report.csv"]
+    for path in targets:
+        check_writable(path, force)
+    maps = {pair: results[n].input_map for pair, n in names.items()}
+    costs = {pair: float(results[n].distortion) for pair, n in names.items()}
+    cc = config.consistency
+    res = consistent_maps(maps, {k: m.vertices for k, m in meshes.items()},
+                          {k: float(np.sqrt(surface_area(m.vertices, m.faces))) for k, m in meshes.items()},
+                          costs, intermediates=cc.intermediates, gate=cc.gate, progress=progress)
+    dest.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for (s, t), n in names.items():
+        write_corr_csv(dest / f"{n}.csv", res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
+        dev = res.deviation[(s, t)]
+        rows.append({"source": s, "target": t, "deviation": "" if dev != dev else f"{dev:.4f}",
+                     "replaced": int((s, t) in res.replaced), "intermediates": " ".join(res.intermediates[(s, t)])})
+    write_csv(dest / "report.csv", rows, CONSISTENCY_COLUMNS)
+    return res

@@ -1,0 +1,155 @@
+"""Maps of a collection checked against each other (cycle consistency).
+
+When every pair of a collection has been matched (``mumatch batch --pairs all``), a map
+``A -> B`` can also be reached through any other specimen ``C``: ``A -> C -> B``. A correct
+map agrees with most of those compositions; a map that went wrong (the wrong hand, a
+flipped symmetric shape, a cusp matched to its neighbour) disagrees with all of them,
+which a single pair cannot see. :func:`consistent_maps` compares every map with the
+compositions through its ``intermediates`` best-matched specimens (lowest summed
+distortion of the two legs) and replaces it by their per-vertex consensus when the map
+lies, on average, more than ``gate`` x sqrt(area of the target) from that consensus.
+Maps within the gate are kept as they were: on TEETH the consensus of the good maps is
+no more precise than the maps themselves (their errors are systematic, shared by every
+path), so only the maps that disagree are changed (docs/benchmarks.md).
+
+The consensus of a vertex is the medoid of its candidate images (the direct one and one
+per composition): the candidate with the least summed Euclidean distance to the others,
+in the target file's frame. A medoid, not a mean, so the result is a vertex of the target
+and one bad path cannot drag it.
+
+This is the collection-level idea of auto3dgm (Boyer et al. 2015: maps propagated through
+the collection) in a voting form. No library we use provides it; the arrays are small
+(intermediates + 1 candidates per vertex), so it is a few lines of numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["compose", "invert_map", "medoid_images", "map_deviation", "ConsistencyResult", "consistent_maps"]
+
+
+def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The map ``A -> C`` followed by ``C -> B``: ``second[first]`` (vertex index arrays)."""
+    return np.asarray(second)[np.asarray(first)]
+
+
+def invert_map(imap: np.ndarray, target_vertices: np.ndarray) -> np.ndarray:
+    """A map ``B -> A`` from a map ``A -> B``: each vertex of B goes to the vertex of A whose image is nearest.
+
+    Exact for a bijection; for a map that misses parts of B, those parts go to the vertex
+    of A that lands closest to them.
+    """
+    target_vertices = np.asarray(target_vertices, float)
+    return cKDTree(target_vertices[np.asarray(imap)]).query(target_vertices)[1].astype(np.int64)
+
+
+def medoid_images(candidates: np.ndarray, target_vertices: np.ndarray) -> np.ndarray:
+    """Per column of ``candidates`` (M candidate images x n source vertices), the medoid image.
+
+    The medoid is the candidate with the least summed Euclidean distance to the column's
+    other candidates (positions from ``target_vertices``); ties go to the earlier row, so
+    put the direct map first.
+    """
+    candidates = np.asarray(candidates)
+    pts = np.asarray(target_vertices, float)[candidates]  # (M, n, 3)
+    cost = np.empty(candidates.shape)
+    for i in range(len(candidates)):
+        cost[i] = np.linalg.norm(pts - pts[i], axis=-1).sum(0)
+    return candidates[np.argmin(cost, axis=0), np.arange(candidates.shape[1])]
+
+
+def map_deviation(first: np.ndarray, second: np.ndarray, target_vertices: np.ndarray, scale: float) -> float:
+    """Mean Euclidean distance between the images of two maps into the same target, / ``scale``."""
+    v = np.asarray(target_vertices, float)
+    return float(np.linalg.norm(v[np.asarray(first)] - v[np.asarray(second)], axis=1).mean() / scale)
+
+
+@dataclass
+class ConsistencyResult:
+    """What :func:`consistent_maps` decided, pair by pair.
+
+    Attributes
+    ----------
+    maps : dict
+        ``(source, target) -> map`` for every pair given: the consensus where it replaced the map, else the map.
+    deviation : dict
+        ``(source, target) -> float``: how far the map lay from its consensus (mean distance / sqrt(area of
+        the target)); NaN where fewer than two intermediates were available.
+    replaced : list
+        The pairs whose map was replaced, in the order of ``maps``.
+    intermediates : dict
+        ``(source, target) -> [names]`` of the specimens the compositions went through.
+    """
+
+    maps: dict
+    deviation: dict
+    replaced: list = field(default_factory=list)
+    intermediates: dict = field(default_factory=dict)
+
+
+def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None = None, intermediates: int = 8,
+                    gate: float = 0.05, progress=None) -> ConsistencyResult:
+    """Replace the maps of a collection that disagree with their compositions through other specimens.
+
+    Parameters
+    ----------
+    maps : dict
+        ``(source, target) -> (n_source,) int array``, each a map between the meshes' own vertices. A pair
+        needs only one direction: the other is obtained with :func:`invert_map` when missing.
+    vertices : dict
+        ``name -> (n, 3)`` vertex positions of every mesh named in ``maps``.
+    scales : dict
+        ``name -> float``, the length that deviations are divided by (sqrt of the surface area).
+    costs : dict, optional
+        ``(source, target) -> float`` (the pairs' distortions): intermediates are ranked by the summed cost
+        of their two legs (a reversed leg takes its pair's cost). Without it, by name.
+    intermediates : int
+        Compositions per pair (the best-ranked specimens linked to both ends). At least 2 are needed.
+    gate : float
+        Replace a map when its mean distance from the consensus exceeds ``gate`` x sqrt(area of the target).
+    progress : callable(done, total), optional
+
+    Returns
+    -------
+    ConsistencyResult
+        The maps are computed from the given maps only (a replaced map is not used to fix another), so
+        the result does not depend on the order of the pairs.
+    """
+    if intermediates < 2:
+        raise ValueError(f"intermediates must be at least 2, got {intermediates}.")
+    costs = costs or {}
+    given = {tuple(k): np.asarray(v, np.int64) for k, v in maps.items()}
+    directed = dict(given)
+    for (s, t), m in given.items():
+        if (t, s) not in directed:
+            directed[(t, s)] = invert_map(m, vertices[t])
+
+    def cost(s, t):
+        return costs.get((s, t), costs.get((t, s), 0.0))
+
+    names = sorted({n for pair in directed for n in pair})
+    out = ConsistencyResult(maps={}, deviation={})
+    for i, (s, t) in enumerate(given):
+        linked = [c for c in names if c not in (s, t) and (s, c) in directed and (c, t) in directed]
+        via = sorted(linked, key=lambda c: (cost(s, c) + cost(c, t), c))[:intermediates]
+        direct = given[(s, t)]
+        out.intermediates[(s, t)] = via
+        if len(via) < 2:
+            out.maps[(s, t)], out.deviation[(s, t)] = direct, float("nan")
+        else:
+            cands = np.stack([direct] + [compose(directed[(s, c)], directed[(c, t)]) for c in via])
+            consensus = medoid_images(cands, vertices[t])
+            dev = map_deviation(direct, consensus, vertices[t], scales[t])
+            out.deviation[(s, t)] = dev
+            if dev > gate:
+                out.maps[(s, t)] = consensus
+                out.replaced.append((s, t))
+            else:
+                out.maps[(s, t)] = direct
+        if progress is not None:
+            progress(i + 1, len(given))
+    return out
