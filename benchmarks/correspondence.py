@@ -8,10 +8,11 @@ with reflections allowed.
         [--collection DIR]  # also every pair of the set matched as 'mumatch batch --all-pairs' does
                             # (outputs kept in DIR/<set>, resumable), then 'mumatch consistency'
 
-With --collection (method "collection"), two more rows: the maps of the batch of all pairs, and
-the same maps after the consistency check (engine/consistency.py), which compares each map
-with its compositions through the other specimens. TEETH then matches all 666 pairs of the 37
-teeth (about 15-20 minutes on 2 cores), FAUST its 45 pairs.
+With --collection, two more rows: the maps of the batch of all pairs, and the same maps after
+the consistency check (engine/consistency.py), which compares each map with its compositions
+through the other specimens. TEETH then matches all 666 pairs of the 37 teeth (about 17
+minutes on 2 cores) and, as every tooth has landmarks, also reports both rows on all 666
+pairs; FAUST matches its 45 pairs.
 
 Besides the summary table, each data set gets a cumulative error table: the fraction of
 landmarks (TEETH) or ground-truth points (FAUST) whose error is within each threshold, one
@@ -131,19 +132,25 @@ def run_collection(folder, out, cfg):
     return direct, res.maps, times, res.replaced
 
 
-def collection_rows(folder, out, cfg, pairs, score, count_flips=False):
-    """The two summary rows of the collection method; ``score(a, b, p2p) -> (errors, flipped)``."""
+def collection_rows(folder, out, cfg, pairs, score, count_flips=False, all_pairs=False):
+    """The summary rows of the collection method; ``score(a, b, p2p) -> (errors, flipped)``.
+
+    Two rows on ``pairs`` (the batch's maps, then after the consistency check) and, with
+    ``all_pairs``, the same two on every pair of the collection."""
     direct, consistent, times, replaced = run_collection(folder, out, cfg)
+    sets = [("", pairs)] + ([(f", all {len(direct)} pairs", [(a, b, "") for a, b in direct])] if all_pairs else [])
     rows = []
-    for label, maps in (("ours, batch of all pairs (mumatch batch --all-pairs)", direct),
-                        (f"ours + consistency (mumatch consistency: {len(replaced)} maps replaced)", consistent)):
-        errs, flips = [], 0
-        for a, b, _ in pairs:
-            e, flipped = score(a, b, maps[(a, b)])
-            errs.append(e)
-            flips += int(flipped)
-        info = [{"match_s": times[(a, b)], "prep_s": 0.0} for a, b, _ in pairs]
-        rows.append(summarise(label, errs, info, extra=flips if count_flips else ""))
+    for suffix, chosen in sets:
+        for label, maps in (("ours, batch of all pairs (mumatch batch --all-pairs)", direct),
+                            (f"ours + consistency (mumatch consistency: {len(replaced)} of the {len(direct)} maps "
+                             f"replaced)", consistent)):
+            errs, flips = [], 0
+            for a, b, _ in chosen:
+                e, flipped = score(a, b, maps[(a, b)])
+                errs.append(e)
+                flips += int(flipped)
+            info = [{"match_s": times[(a, b)], "prep_s": 0.0} for a, b, _ in chosen]
+            rows.append(summarise(label + suffix, errs, info, extra=flips if count_flips else ""))
     return rows
 
 
@@ -276,7 +283,7 @@ def bench_teeth(methods, max_pairs, cfgs, cache, collection=""):
     out = []
     if collection:
         out += collection_rows(need_shared("teeth") / "meshes", Path(collection) / "teeth", cfgs["ours (full)"], pairs,
-                               lambda a, b, p2p: (ev.errors(b, p2p[lm[a]], lm[b]), False))
+                               lambda a, b, p2p: (ev.errors(b, p2p[lm[a]], lm[b]), False), all_pairs=True)
         for r in out:
             print(table([_shown(r)]), flush=True)
     for method in methods:

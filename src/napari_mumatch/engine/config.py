@@ -236,7 +236,8 @@ class ConsistencyConfig:
                                "legs have the lowest summed distortion.", (2, 10000))
     gate: float = param(0.05, "A map is replaced by the per-vertex consensus (medoid) of itself and its compositions "
                         "when it lies further than this from it, on average, in units of sqrt(area of the target) "
-                        "(TEETH: 0.05 replaces 3 of 54 maps, the mean error 6.03 -> 5.08; docs/benchmarks.md).",
+                        "(TEETH, all 666 pairs of 37 teeth: 94 maps replaced, mean landmark error 11.10 -> 6.79; "
+                        "docs/benchmarks.md).",
                         (0.0, 100.0))
 
 
