@@ -42,6 +42,14 @@ def test_batch_from_python(tmp_path):
     assert [k for k, _ in events].count("done") == 3
 
 
+def test_collection_consistency():
+    module = load("collection_consistency")
+    result, before, after = module.run(vertices=400)
+    assert result.replaced == [module.WRONG]
+    assert before[module.WRONG] > 0.3 and after[module.WRONG] < 0.06  # back to the others' precision
+    assert max(e for pair, e in after.items() if pair != module.WRONG) < 0.08
+
+
 @pytest.mark.parametrize("name", sorted(p.stem for p in EXAMPLES.glob("*.py")))
 def test_every_example_has_a_title_and_a_main(name):
     module = load(name)
