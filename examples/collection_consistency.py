@@ -26,20 +26,10 @@ from napari_mumatch.engine.consistency import consistent_maps
 from napari_mumatch.engine.match import match
 from napari_mumatch.engine.mesh import Mesh, surface_area
 from napari_mumatch.engine.prepare import prepare
-from napari_mumatch.engine.samples import ellipsoid_mesh
+from napari_mumatch.engine.samples import bumpy_shape as bumpy, ellipsoid_mesh
 
 NAMES = ["cell0", "cell1", "cell2", "cell3", "cell4"]
 WRONG = ("cell0", "cell2")
-
-
-def bumpy(v: np.ndarray) -> np.ndarray:
-    """An asymmetric shape from points of the unit sphere: an ellipsoid with two bumps."""
-    v = v * [1.5, 1.0, 0.7]
-    for centre, height in (([1.0, 0.5, 0.3], 0.6), ([-0.6, -0.7, 0.2], 0.35)):
-        c = np.asarray(centre) / np.linalg.norm(centre)
-        u = v / np.linalg.norm(v, axis=1, keepdims=True)
-        v = v * (1 + height * np.exp(-np.sum((u - c) ** 2, axis=1) / 0.15))[:, None]
-    return v
 
 
 def collection(seed: int = 0):

@@ -34,6 +34,7 @@ __all__ = [
     "sphere_mesh",
     "ellipsoid_mesh",
     "disc_mesh",
+    "bumpy_shape",
 ]
 
 
@@ -115,6 +116,20 @@ def ellipsoid_mesh(semi_axes=(1.0, 0.7, 0.5), subdivisions: int = 3, name: str =
     """Closed ellipsoid mesh: an icosphere scaled by ``semi_axes`` along its 3 axes."""
     m = sphere_mesh(subdivisions, 1.0, name=name)
     return Mesh(m.vertices * np.asarray(semi_axes, dtype=np.float64), m.faces, name=name)
+
+
+def bumpy_shape(v: np.ndarray) -> np.ndarray:
+    """An asymmetric shape from points ``v`` of the unit sphere: an ellipsoid with two bumps.
+
+    No reflection or rotation maps it onto itself, so a map to a copy of it has one right
+    answer (the examples use it as a "cell" with a known correspondence).
+    """
+    v = np.asarray(v, dtype=np.float64) * [1.5, 1.0, 0.7]
+    for centre, height in (([1.0, 0.5, 0.3], 0.6), ([-0.6, -0.7, 0.2], 0.35)):
+        c = np.asarray(centre) / np.linalg.norm(centre)
+        u = v / np.linalg.norm(v, axis=1, keepdims=True)
+        v = v * (1 + height * np.exp(-np.sum((u - c) ** 2, axis=1) / 0.15))[:, None]
+    return v
 
 
 def disc_mesh(n_rings: int = 12, radius: float = 1.0, height: float = 0.3, name: str = "disc") -> Mesh:
