@@ -375,6 +375,10 @@ def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
     assert main(["consistency", str(out)]) == 2  # no overwrite without --force
     assert "already exists" in capsys.readouterr().err and (dest / "report.csv").read_bytes() == before
     assert main(["consistency", str(out), "--force", "-q"]) == 0
+    write_mesh(folder / "b.ply", ellipsoid_mesh(AXES["e"], 3, name="b"))  # b changed since the batch
+    assert main(["consistency", str(out), "--force"]) == 2
+    assert "b.ply: missing or changed since the batch ran" in capsys.readouterr().err
+    assert (dest / "report.csv").read_bytes() == before
 
 
 def csv_rows(path):
