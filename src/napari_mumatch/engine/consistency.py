@@ -44,7 +44,7 @@ def invert_map(imap: np.ndarray, target_vertices: np.ndarray) -> np.ndarray:
     of A that lands closest to them.
     """
     target_vertices = np.asarray(target_vertices, float)
-    return cKDTree(target_vertices[np.asarray(imap)]).query(target_vertices)[1].astype(np.int64)
+    return cKDTree(target_vertices[np.asarray(imap)]).query(target_vertices)[1].astype(np.int32)
 
 
 def medoid_images(candidates: np.ndarray, target_vertices: np.ndarray) -> np.ndarray:
@@ -122,7 +122,8 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
     if intermediates < 2:
         raise ValueError(f"intermediates must be at least 2, got {intermediates}.")
     costs = costs or {}
-    given = {tuple(k): np.asarray(v, np.int64) for k, v in maps.items()}
+    # int32 indices: a collection of n specimens holds n (n - 1) maps here (both directions)
+    given = {tuple(k): np.asarray(v, np.int32) for k, v in maps.items()}
     directed = dict(given)
     for (s, t), m in given.items():
         if (t, s) not in directed:

@@ -211,14 +211,16 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
                 raise MumatchError(f"{info['file']}: missing or changed since the batch ran; the stored maps no "
                                    f"longer apply to it (rerun the batch).")
             meshes[name] = read_mesh(info["file"])
-        results = bt.load_results(out, {"pairs": done})
+        maps, costs = {}, {}
+        for e in done.values():  # only the two arrays needed: a large collection's fmaps would not fit
+            with np.load(out / e["npz"], allow_pickle=False) as z:
+                maps[(e["source"], e["target"])] = z["input_map"].astype(np.int32)
+                costs[(e["source"], e["target"])] = float(z["distortion"])
     dest = Path(dest) if dest is not None else out / "consistent"
     names = {(e["source"], e["target"]): n for n, e in done.items()}
     targets = [dest / f"{n}.csv" for n in names.values()] + [dest / "report.csv"]
     for path in targets:
         check_writable(path, force)
-    maps = {pair: results[n].input_map for pair, n in names.items()}
-    costs = {pair: float(results[n].distortion) for pair, n in names.items()}
     cc = config.consistency
     res = consistent_maps(maps, {k: m.vertices for k, m in meshes.items()},
                           {k: float(np.sqrt(surface_area(m.vertices, m.faces))) for k, m in meshes.items()},
