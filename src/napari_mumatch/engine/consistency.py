@@ -1,6 +1,6 @@
 """Maps of a collection checked against each other (cycle consistency).
 
-When every pair of a collection has been matched (``mumatch batch --pairs all``), a map
+When every pair of a collection has been matched (``mumatch batch --all-pairs``), a map
 ``A -> B`` can also be reached through any other specimen ``C``: ``A -> C -> B``. A correct
 map agrees with most of those compositions; a map that went wrong (the wrong hand, a
 flipped symmetric shape, a cusp matched to its neighbour) disagrees with all of them,
