@@ -341,17 +341,15 @@ def test_resume_after_sigkill(tmp_path, client):
         clean.manifest["pairs"]["a__b"]["key"]
 
 
-def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
-    """``mumatch consistency`` on a batch of all pairs whose stored maps are set to known ones."""
+def _batch_with_known_maps(tmp_path):
+    """A batch of all pairs of a-d whose stored maps are set to known ones: the identity (the
+    samples share their vertex order, so it is the true map), except the x-mirror for a__c."""
     from scipy.spatial import cKDTree
 
     folder, cfg_file = make_folder(tmp_path, "abcd")
     out = tmp_path / "out"
-    assert main(["consistency", str(out)]) == 2
-    assert "not a 'mumatch batch' output" in capsys.readouterr().err
     result = batch.run_batch(folder, out, ("all", None), load_config(cfg_file))
     assert result.done == 6
-    # the samples share their vertex order: the true map is the identity; a__c gets the x-mirror
     v = ellipsoid_mesh(AXES["a"], 3).vertices
     mirror = cKDTree(v).query(v * (-1, 1, 1))[1]
     for name, e in result.manifest["pairs"].items():
@@ -360,6 +358,14 @@ def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
         arrays["input_map"] = mirror if name == "a__c" else np.arange(len(v))
         with open(out / e["npz"], "wb") as fh:
             np.savez(fh, **arrays)
+    return folder, cfg_file, out, v, mirror
+
+
+def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
+    """``mumatch consistency`` on a batch of all pairs whose stored maps are set to known ones."""
+    assert main(["consistency", str(tmp_path / "none")]) == 2
+    assert "not a 'mumatch batch' output" in capsys.readouterr().err
+    folder, cfg_file, out, v, mirror = _batch_with_known_maps(tmp_path)
     assert main(["consistency", str(out), "--intermediates", "2"]) == 0
     said = capsys.readouterr().out
     assert "replaced 1" in said and "replaced a -> c" in said
@@ -379,6 +385,64 @@ def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
     assert main(["consistency", str(out), "--force"]) == 2
     assert "b.ply: missing or changed since the batch ran" in capsys.readouterr().err
     assert (dest / "report.csv").read_bytes() == before
+
+
+def test_analyze_takes_the_maps_replaced_by_the_consistency_check(tmp_path, capsys):
+    """``mumatch analyze --matches CHECKED``: the replaced map (a -> c) comes from the check, brought to the
+    resampled meshes, and the others from the batch it checked; without it, the batch's wrong map is used."""
+    from napari_mumatch.engine.matchset import load_pair
+    from napari_mumatch.engine.prepare import prepare
+
+    folder, cfg_file, out, v, mirror = _batch_with_known_maps(tmp_path)
+    dest = out / "consistent"
+    assert main(["consistency", str(out), "--intermediates", "2", "-q"]) == 0
+    m = json.loads((dest / "consistency.json").read_text())
+    assert [n for n, e in m["pairs"].items() if e["replaced"]] == ["a__c"] and m["pairs"]["a__c"]["reflected"] is False
+    assert m["pairs"]["a__b"]["reflected"] == batch.read_manifest(out)["pairs"]["a__b"]["reflected"]
+    cfg = load_config(cfg_file)
+    pa, pc = (prepare(ellipsoid_mesh(AXES[n], 3, name=n), cfg) for n in "ac")
+
+    def run(ana, source, reference="a", pair="a__c"):
+        assert main(["analyze", str(folder), "--reference", reference, "-o", str(ana), "--matches", str(source),
+                     "--config", str(cfg_file), "--permutations", "10"]) == 0
+        said = capsys.readouterr().out
+        entries = json.loads((ana / "manifest.json").read_text())["pairs"]
+        return said, entries, load_pair(ana / entries[pair]["npz"])
+
+    said, entries, corr = run(tmp_path / "ana", dest)
+    assert "(2 matches reused, 1 checked by 'mumatch consistency', 0 computed)" in said
+    assert entries["a__c"]["message"].startswith("checked by mumatch consistency")
+    np.testing.assert_array_equal(corr.input_map, np.arange(len(v)))
+    assert not corr.reflected and len(corr.p2p) == pa.n_vertices
+    # the known answer on the resampled meshes: a's point x goes to x scaled by the axes' ratio
+    truth = pa.vertices * np.divide(AXES["c"], AXES["a"])
+    spacing = np.sqrt(pc.area / pc.n_vertices)
+    assert np.linalg.norm(pc.vertices[corr.p2p] - truth, axis=1).mean() < 0.5 * spacing
+    assert np.linalg.norm(pa.vertices[corr.p2p_inverse] * np.divide(AXES["c"], AXES["a"]) - pc.vertices,
+                          axis=1).mean() < 0.5 * spacing
+    said, entries, corr = run(tmp_path / "ana_batch", out)  # the batch alone: its mirror map
+    assert "(3 matches reused, 0 computed)" in said
+    np.testing.assert_array_equal(corr.input_map, mirror)
+    # from c, the checked a -> c inverted (the identity again); from b, a -> c in the distortion matrix
+    said, entries, corr = run(tmp_path / "ana_c", dest, reference="c", pair="c__a")
+    assert "1 checked by 'mumatch consistency'" in said
+    np.testing.assert_array_equal(corr.input_map, np.arange(len(v)))
+    assert np.linalg.norm(pa.vertices[corr.p2p] - pc.vertices / np.divide(AXES["c"], AXES["a"]), axis=1).mean() < \
+        0.5 * spacing
+    with np.load(out / "pairs" / "a__c.npz") as z:
+        stored = float(z["distortion"])
+    matrices = []
+    for ana, source in ((tmp_path / "ana_b", dest), (tmp_path / "ana_b_batch", out)):
+        run(ana, source, reference="b", pair="b__c")
+        matrices.append({(r["specimen"], k): float(x) for r in csv_rows(ana / "distortion.csv")
+                         for k, x in r.items() if k != "specimen"})
+    checked_d, batch_d = matrices  # only a <-> c differs, and the batch's is the stored one
+    assert {k for k in checked_d if checked_d[k] != batch_d[k]} == {("a", "c"), ("c", "a")}
+    assert batch_d[("a", "c")] == pytest.approx(stored, rel=1e-5) and checked_d[("a", "c")] > 0
+    (dest / "a__c.csv").write_text((dest / "a__c.csv").read_text().replace("\n0,", "\n0,1", 1))
+    assert main(["analyze", str(folder), "--reference", "a", "-o", str(tmp_path / "ana2"), "--matches", str(dest),
+                 "--config", str(cfg_file)]) == 2
+    assert "a__c.csv: missing or changed since 'mumatch consistency' wrote it" in capsys.readouterr().err
 
 
 def csv_rows(path):

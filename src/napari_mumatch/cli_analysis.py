@@ -60,9 +60,10 @@ def cmd_analyze(args):
                  n_permutations=args.permutations, seed=args.seed, n_modes=args.modes, mode_sd=args.mode_sd,
                  force=args.force, distortion=args.distortion, reuse=args.matches or (), rematch=args.rematch,
                  warn=_note, **_groups_args(args))
-    reused = sum(v == "reused" for v in stats["matches"].values())
-    say(args, f"analysed {stats['n_specimens']} specimens ({reused} matches reused, "
-              f"{len(stats['matches']) - reused} computed) in {time.perf_counter() - t0:.1f} s -> {args.output}")
+    how = list(stats["matches"].values())
+    checked = f", {how.count('checked')} checked by 'mumatch consistency'" if "checked" in how else ""
+    say(args, f"analysed {stats['n_specimens']} specimens ({how.count('reused')} matches reused{checked}, "
+              f"{how.count('computed')} computed) in {time.perf_counter() - t0:.1f} s -> {args.output}")
     a = stats.get("procrustes_anova")
     if a:
         say(args, f"  Procrustes ANOVA: F = {a['F']:.3g}, R2 = {a['R2']:.3f}, p = {a['p_value']:.3g} "
@@ -139,7 +140,8 @@ def _group_options(s):
     s.add_argument("--permutations", type=int, default=999, metavar="P", help="permutations of the tests (default 999)")
     s.add_argument("--seed", type=int, default=0, help="random seed of the tests (default 0)")
     s.add_argument("--matches", action="append", metavar="BATCH_OUT", help="a 'mumatch batch' output folder to "
-                   "reuse matches from (repeatable; DIR and OUT are always searched)")
+                   "reuse matches from, or a 'mumatch consistency' output folder: the maps it replaced, and the "
+                   "others from the batch it checked (repeatable; DIR and OUT are always searched)")
 
 
 def register(sub, common) -> None:
@@ -150,9 +152,10 @@ def register(sub, common) -> None:
         "analyze", help="shape analysis of a folder: GPA, PCA, group tests, distortion matrix, report",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Match every mesh of DIR to the reference (reusing 'mumatch batch' results in DIR, OUT or\n"
-        "--matches), superimpose them by generalised Procrustes analysis and write to OUT: mean_shape.ply\n"
-        "(scalar std), pca_scores.csv, pca_modes/, distortion.csv/.png, stats.json, mean_difference.ply\n"
-        "(with groups) and report.md. See docs/analysis.md.")
+        "--matches, and the maps replaced by 'mumatch consistency' when its folder is given as --matches),\n"
+        "superimpose them by generalised Procrustes analysis and write to OUT: mean_shape.ply (scalar std),\n"
+        "pca_scores.csv, pca_modes/, distortion.csv/.png, stats.json, mean_difference.ply (with groups) and\n"
+        "report.md. See docs/analysis.md.")
     s.add_argument("folder", metavar="DIR", help="folder of mesh files (names = file stems)")
     s.add_argument("--reference", required=True, metavar="NAME", help="the reference mesh (a file stem)")
     s.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
@@ -208,8 +211,9 @@ def register(sub, common) -> None:
         "through the K specimens C best matched to both ends; a map further than GATE x sqrt(area) from the\n"
         "per-vertex consensus (medoid) of itself and those compositions is replaced by the consensus.\n"
         "Writes OUT/<source>__<target>.csv for every pair (the batch's CSV format) and OUT/report.csv\n"
-        "(source,target,deviation,replaced,intermediates). Needs a batch of all pairs (--all-pairs).\n"
-        "See docs/batch.md.")
+        "(source,target,deviation,replaced,intermediates), then OUT/consistency.json. Needs a batch of all\n"
+        "pairs (--all-pairs). 'mumatch analyze DIR -o A --reference R --matches OUT' then analyses the\n"
+        "collection with the checked maps. See docs/batch.md.")
     s.add_argument("batch", metavar="BATCH_OUT", help="output folder of 'mumatch batch'")
     s.add_argument("-o", "--output", metavar="OUT", help="output folder (default BATCH_OUT/consistent)")
     s.add_argument("--intermediates", type=int, metavar="K",

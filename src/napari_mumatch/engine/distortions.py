@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import batch as bt
+from .checked import find_checked, load_checked
 from .config import Config
 from .errors import MumatchError
 from .matchset import MatchSet, find_stored, load_pair, pair_keys, store_pair
@@ -61,7 +62,8 @@ def matched_distortions(ms: MatchSet, names, config: Config, progress=None) -> t
 
     ``D[i, j] = D[j, i]`` is the distortion of the match ``min(i, j) -> max(i, j)``
     (names in sorted order, the ``batch --all-pairs`` convention); matches with the
-    reference are the collection's. A failed pair gets the composed value
+    reference are the collection's, and a map replaced by a ``mumatch consistency`` output
+    given as ``--matches`` is taken from it. A failed pair gets the composed value
     (:func:`composed_distortions`). New matches are stored in ``ms.out/pairs``.
 
     Parameters
@@ -92,7 +94,11 @@ def matched_distortions(ms: MatchSet, names, config: Config, progress=None) -> t
         else:
             key_st, key_ts = pair_keys(ms, s, t)
             found = find_stored(here, s, t, key_st, key_ts)
-            if found is not None:
+            if (hit := find_checked(ms.checked, s, t, key_st, key_ts)) is not None:  # replaced by the check
+                d = load_checked(hit, ms.prepared[s], ms.prepared[t], ms.inputs[s].vertices, ms.inputs[t].vertices,
+                                 config).distortion
+                counts["reused"] += 1
+            elif found is not None:
                 d = float(load_pair(found[0]).distortion)
                 counts["reused"] += 1
             else:

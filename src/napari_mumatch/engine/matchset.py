@@ -6,8 +6,10 @@ and ``.csv``, ``OUT/manifest.json`` with the pair keys), so a rerun or
 ``mumatch batch --status OUT`` sees them, and an interrupted run resumes. Batch
 outputs are also searched in the mesh folder and in the folders given as ``reuse``:
 a pair is reused only when its key (input file hashes, parameters, package
-versions) matches, in either direction (``b__a`` is inverted). ``mumatch match``
-CSV files (input resolution) are not reused.
+versions) matches, in either direction (``b__a`` is inverted). A ``mumatch
+consistency`` output given as ``reuse`` contributes the maps it replaced (they take
+precedence) and the batch it checked (:mod:`.checked`). ``mumatch match`` CSV files
+(input resolution) are not reused.
 
 :func:`superimpose` runs the generalised Procrustes analysis of the matched
 specimens; the distortion matrix is in :mod:`.distortions`.
@@ -23,7 +25,10 @@ import numpy as np
 from . import batch as bt
 from .config import Config
 from .correspondence import Correspondence, input_resolution_map, write_csv as write_corr_csv
+from .checked import find_checked, load_checked, read_checked
 from .errors import MumatchError
+
+CHECKED_KEY = "+consistency"  # appended to the batch key of a map taken from a 'mumatch consistency' output
 
 __all__ = ["MatchSet", "match_reference", "superimpose", "load_pair", "pair_keys", "find_stored", "store_pair"]
 
@@ -49,9 +54,12 @@ class MatchSet:
     out : Path
         The output folder (pairs in ``out/pairs``).
     sources : dict
-        ``name -> "computed" | "reused"``.
+        ``name -> "computed" | "reused" | "checked"`` (``checked``: a map replaced by ``mumatch consistency``).
     others : list
         ``(folder, manifest)`` of the other batch outputs searched for stored pairs.
+    checked : list
+        ``(folder, manifest)`` of the ``mumatch consistency`` outputs given: their replaced maps are taken
+        before any stored pair (:mod:`.checked`).
     """
 
     reference: object  # PreparedMesh
@@ -61,8 +69,9 @@ class MatchSet:
     failures: dict
     manifest: dict
     out: Path
-    sources: dict = field(default_factory=dict)  # name -> "computed" | "reused"
+    sources: dict = field(default_factory=dict)  # name -> "computed" | "reused" | "checked"
     others: list = field(default_factory=list)  # manifests of the other folders searched
+    checked: list = field(default_factory=list)  # (folder, manifest) of 'mumatch consistency' outputs given
 
 
 def load_pair(path) -> Correspondence:
@@ -139,8 +148,9 @@ def match_reference(folder, reference: str, out, config: Config | None = None, r
                     progress=None) -> MatchSet:
     """Prepare every mesh of ``folder`` (cached) and match the reference to each, reusing stored pairs.
 
-    Pairs come, in order, from ``OUT`` (unless ``rematch``), from batch outputs in ``folder``
-    and ``reuse``, else they are computed; new pairs are written to ``OUT/pairs`` at once.
+    Pairs come, in order, from the maps replaced by a ``mumatch consistency`` output in ``reuse``,
+    from ``OUT`` (unless ``rematch``), from batch outputs in ``folder`` and ``reuse``, else they
+    are computed; new pairs are written to ``OUT/pairs`` at once.
 
     Parameters
     ----------
@@ -152,7 +162,7 @@ def match_reference(folder, reference: str, out, config: Config | None = None, r
         Output folder (batch layout: ``manifest.json`` and ``pairs/``).
     config : Config, optional
     reuse : sequence of paths
-        Other ``mumatch batch`` output folders to take matches from.
+        Other ``mumatch batch`` output folders to take matches from, or ``mumatch consistency`` outputs.
     rematch : bool
         Recompute the pairs stored in ``out``.
     progress : callable(stage: str, done: int, total: int), optional
@@ -181,15 +191,26 @@ def match_reference(folder, reference: str, out, config: Config | None = None, r
         manifest["pairs"].setdefault(name, e)
     prepared, inputs, failures = _prepare_all(meshes, reference, config, progress)
     ms = MatchSet(prepared[reference], prepared, inputs, {}, failures, manifest, out)
-    for f in dict.fromkeys([Path(folder), *map(Path, reuse)]):
+    searched = set()
+    for f in [Path(folder), *map(Path, reuse)]:
+        if (found := read_checked(f)) is not None:  # a 'mumatch consistency' output: its replaced maps ...
+            ms.checked.append((f, found[1]))
+            f = found[0]  # ... and every other pair from the batch it checked
         m = bt.read_manifest(f)
-        if m is not None and f.resolve() != out.resolve():
+        if m is not None and f.resolve() != out.resolve() and f.resolve() not in searched:
+            searched.add(f.resolve())
             ms.others.append((f, m))
     others = [n for n in meshes if n != reference and n in prepared]
     for i, name in enumerate(others, start=1):
         key_st, key_ts = pair_keys(ms, reference, name)
         corr = None
-        if bt.pair_name(reference, name) not in todo:
+        if (hit := find_checked(ms.checked, reference, name, key_st, key_ts)) is not None:
+            corr = load_checked(hit, ms.reference, prepared[name], inputs[reference].vertices, inputs[name].vertices,
+                                config)
+            # under its own key: a later run without the check's folder does not take it for the batch's map
+            store_pair(ms, reference, name, corr, key_st + CHECKED_KEY, f"checked by mumatch consistency ({hit[0]})")
+            ms.sources[name] = "checked"
+        elif bt.pair_name(reference, name) not in todo:
             corr = load_pair(out / manifest["pairs"][bt.pair_name(reference, name)]["npz"])
             ms.sources[name] = "reused"
         elif (found := find_stored(ms.others, reference, name, key_st, key_ts)) is not None:

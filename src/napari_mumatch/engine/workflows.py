@@ -181,13 +181,19 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     runs :func:`.consistency.consistent_maps` (options in ``config.consistency``) and writes to
     ``dest`` (default ``out/consistent``) one correspondence CSV per pair, in the batch's file
     names (the consensus where it replaced the map, else the map as stored), and
-    ``report.csv`` with each pair's deviation from its consensus. Existing files are not
-    overwritten without ``force``; every file is written atomically. The batch folder is
-    locked while it is read. Returns the :class:`.consistency.ConsistencyResult`.
+    ``report.csv`` with each pair's deviation from its consensus, then ``consistency.json``
+    (:mod:`.checked`: what ``--matches`` of the analyses reads; an interrupted check leaves
+    none). Existing files are not overwritten without ``force``; every file is written
+    atomically. The batch folder is locked while it is read. Returns the
+    :class:`.consistency.ConsistencyResult`.
     """
+    import json
+
     import numpy as np
 
     from . import batch as bt
+    from . import checked
+    from .atomic import write_text
     from .consistency import consistent_maps
     from .correspondence import write_csv as write_corr_csv
     from .folder_lock import OutputLock
@@ -211,14 +217,15 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
                 raise MumatchError(f"{info['file']}: missing or changed since the batch ran; the stored maps no "
                                    f"longer apply to it (rerun the batch).")
             meshes[name] = read_mesh(info["file"])
-        maps, costs = {}, {}
+        maps, costs, hands = {}, {}, {}
         for e in done.values():  # only the two arrays needed: a large collection's fmaps would not fit
             with np.load(out / e["npz"], allow_pickle=False) as z:
                 maps[(e["source"], e["target"])] = z["input_map"].astype(np.int32)
                 costs[(e["source"], e["target"])] = float(z["distortion"])
+                hands[(e["source"], e["target"])] = bool(z["reflected"])
     dest = Path(dest) if dest is not None else out / "consistent"
     names = {(e["source"], e["target"]): n for n, e in done.items()}
-    targets = [dest / f"{n}.csv" for n in names.values()] + [dest / "report.csv"]
+    targets = [dest / f"{n}.csv" for n in names.values()] + [dest / "report.csv", dest / checked.MANIFEST]
     for path in targets:
         check_writable(path, force)
     cc = config.consistency
@@ -226,11 +233,21 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
                           {k: float(np.sqrt(surface_area(m.vertices, m.faces))) for k, m in meshes.items()},
                           costs, intermediates=cc.intermediates, gate=cc.gate, progress=progress)
     dest.mkdir(parents=True, exist_ok=True)
-    rows = []
+    (dest / checked.MANIFEST).unlink(missing_ok=True)  # rewritten last, once every CSV is in place
+    rows, entries = [], {}
+    replaced = set(res.replaced)
     for (s, t), n in names.items():
         write_corr_csv(dest / f"{n}.csv", res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
         dev = res.deviation[(s, t)]
         rows.append({"source": s, "target": t, "deviation": "" if dev != dev else f"{dev:.4f}",
-                     "replaced": int((s, t) in res.replaced), "intermediates": " ".join(res.intermediates[(s, t)])})
+                     "replaced": int((s, t) in replaced), "intermediates": " ".join(res.intermediates[(s, t)])})
+        reflected = (checked.map_reflected(res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
+                     if (s, t) in replaced else hands[(s, t)])
+        entries[n] = {"source": s, "target": t, "key": done[n]["key"], "csv": f"{n}.csv",
+                      "csv_sha256": bt.file_sha256(dest / f"{n}.csv"), "replaced": (s, t) in replaced,
+                      "reflected": reflected, "deviation": None if dev != dev else round(dev, 6)}
     write_csv(dest / "report.csv", rows, CONSISTENCY_COLUMNS)
+    manifest_out = {"format": checked.FORMAT, "batch": str(out.resolve()), "intermediates": cc.intermediates,
+                    "gate": cc.gate, "pairs": entries}
+    write_text(dest / checked.MANIFEST, json.dumps(manifest_out, indent=1) + "\n")
     return res

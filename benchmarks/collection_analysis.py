@@ -1,0 +1,78 @@
+"""Shape analysis of the TEETH collection with the batch's maps and with the maps checked by `mumatch consistency`.
+
+    python benchmarks/collection_analysis.py BATCH_OUT [--references all|NAME,NAME]
+
+BATCH_OUT is a batch of all 666 TEETH pairs, checked: what
+`python benchmarks/correspondence.py --teeth --methods none --collection DIR` leaves in DIR/teeth
+(`mumatch batch ../shared/data/teeth/meshes -o BATCH_OUT --all-pairs` and `mumatch consistency BATCH_OUT`
+do the same). For each reference, the collection is matched to it as `mumatch analyze --matches`
+does (every map taken from the batch, or from BATCH_OUT/consistent where it replaced one) and
+superimposed by GPA; printed per reference and on average: how many of the reference's 36 maps
+the check replaced, their mean landmark error (x100, as in benchmarks/correspondence.py), the mean
+per-vertex standard deviation of the GPA (in the teeth's units) and the mean Procrustes distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _common import machine, need_shared, table
+from correspondence import Evaluator, teeth_pairs
+
+from napari_mumatch.engine import batch as bt
+from napari_mumatch.engine.config import config_from_dict
+from napari_mumatch.engine.matchset import match_reference, superimpose
+
+
+def analyse(meshes, reference, source, cfg, ev, lm):
+    """Match the collection to ``reference`` taking maps from ``source``; GPA; the figures of one row."""
+    with tempfile.TemporaryDirectory() as tmp:
+        ms = match_reference(meshes, reference, tmp, cfg, reuse=[source])
+    names = [reference] + sorted(ms.corrs)
+    _, res, _ = superimpose(ms, names)
+    errs = [ev.errors(n, ms.corrs[n].input_map[lm[reference]], lm[n]).mean() for n in names[1:]]
+    return {"checked": sum(v == "checked" for v in ms.sources.values()),
+            "computed": sum(v == "computed" for v in ms.sources.values()),
+            "landmark_x100": 100 * float(np.mean(errs)), "std": float(res.std_physical.mean()),
+            "procrustes": float(res.distances[1:].mean())}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("batch", type=Path, help="a checked batch of all TEETH pairs")
+    ap.add_argument("--references", default="all", help="'all' or comma-separated tooth names")
+    args = ap.parse_args()
+    manifest = bt.read_manifest(args.batch)
+    if manifest is None or not (args.batch / "consistent" / "consistency.json").is_file():
+        sys.exit(f"{args.batch}: not a batch checked by 'mumatch consistency' (see this script's docstring).")
+    cfg = bt.with_cache_folder(config_from_dict(manifest["config"]), args.batch)
+    _, paths, lm = teeth_pairs()
+    ev = Evaluator(paths)
+    meshes = need_shared("teeth") / "meshes"
+    refs = sorted(manifest["inputs"]) if args.references == "all" else args.references.split(",")
+    print(machine())
+    rows, t0 = [], time.perf_counter()
+    for ref in refs:
+        for label, source in (("batch", args.batch), ("checked", args.batch / "consistent")):
+            r = {"reference": ref, "maps": label, **analyse(meshes, ref, source, cfg, ev, lm)}
+            rows.append(r)
+            print(table([r]), flush=True)
+    print(f"\n{len(refs)} references in {time.perf_counter() - t0:.0f} s\n")
+    summary = []
+    for label in ("batch", "checked"):
+        mine = [r for r in rows if r["maps"] == label]
+        summary.append({"maps": label, "references": len(mine),
+                        **{k: float(np.mean([r[k] for r in mine])) for k in ("checked", "landmark_x100", "std",
+                                                                             "procrustes")},
+                        "worst landmark_x100": max(r["landmark_x100"] for r in mine)})
+    print(table(summary))
+
+
+if __name__ == "__main__":
+    main()
