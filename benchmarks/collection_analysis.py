@@ -1,11 +1,11 @@
 """Shape analysis of the TEETH collection with the batch's maps and with the maps checked by `mumatch consistency`.
 
-    python benchmarks/collection_analysis.py BATCH_OUT [--references all|NAME,NAME]
+    python benchmarks/collection_analysis.py BATCH_OUT [--checked DIR] [--references all|NAME,NAME]
 
 BATCH_OUT is a batch of all 666 TEETH pairs, checked: what
 `python benchmarks/correspondence.py --teeth --methods none --collection DIR` leaves in DIR/teeth
 (`mumatch batch ../shared/data/teeth/meshes -o BATCH_OUT --all-pairs` and `mumatch consistency BATCH_OUT`
-do the same). For each reference, the collection is matched to it as `mumatch analyze --matches`
+do the same; `--checked DIR` takes the check written elsewhere, e.g. with other options). For each reference, the collection is matched to it as `mumatch analyze --matches`
 does (every map taken from the batch, or from BATCH_OUT/consistent where it replaced one) and
 superimposed by GPA; printed per reference and on average: how many of the reference's 36 maps
 the check replaced, their mean landmark error (x100, as in benchmarks/correspondence.py), the mean
@@ -46,10 +46,12 @@ def analyse(meshes, reference, source, cfg, ev, lm):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("batch", type=Path, help="a checked batch of all TEETH pairs")
+    ap.add_argument("--checked", type=Path, help="the 'mumatch consistency' output (default BATCH_OUT/consistent)")
     ap.add_argument("--references", default="all", help="'all' or comma-separated tooth names")
     args = ap.parse_args()
+    checked = args.checked or args.batch / "consistent"
     manifest = bt.read_manifest(args.batch)
-    if manifest is None or not (args.batch / "consistent" / "consistency.json").is_file():
+    if manifest is None or not (checked / "consistency.json").is_file():
         sys.exit(f"{args.batch}: not a batch checked by 'mumatch consistency' (see this script's docstring).")
     cfg = bt.with_cache_folder(config_from_dict(manifest["config"]), args.batch)
     _, paths, lm = teeth_pairs()
@@ -59,7 +61,7 @@ def main():
     print(machine())
     rows, t0 = [], time.perf_counter()
     for ref in refs:
-        for label, source in (("batch", args.batch), ("checked", args.batch / "consistent")):
+        for label, source in (("batch", args.batch), ("checked", checked)):
             r = {"reference": ref, "maps": label, **analyse(meshes, ref, source, cfg, ev, lm)}
             rows.append(r)
             print(table([r]), flush=True)

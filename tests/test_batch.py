@@ -380,7 +380,9 @@ def test_consistency_of_a_batch_replaces_the_one_wrong_map(tmp_path, capsys):
     before = (dest / "report.csv").read_bytes()
     assert main(["consistency", str(out)]) == 2  # no overwrite without --force
     assert "already exists" in capsys.readouterr().err and (dest / "report.csv").read_bytes() == before
-    assert main(["consistency", str(out), "--force", "-q"]) == 0
+    assert json.loads((dest / "consistency.json").read_text())["consensus"] == "path"
+    assert main(["consistency", str(out), "--force", "-q", "--consensus", "vertex"]) == 0
+    assert json.loads((dest / "consistency.json").read_text())["consensus"] == "vertex"
     write_mesh(folder / "b.ply", ellipsoid_mesh(AXES["e"], 3, name="b"))  # b changed since the batch
     assert main(["consistency", str(out), "--force"]) == 2
     assert "b.ply: missing or changed since the batch ran" in capsys.readouterr().err

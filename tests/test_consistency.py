@@ -7,7 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from napari_mumatch.engine.consistency import compose, consistent_maps, invert_map, map_deviation, medoid_images
+from napari_mumatch.engine.consistency import (compose, consistent_maps, invert_map, map_deviation, medoid_images,
+                                               medoid_map)
 from napari_mumatch.engine.mesh import surface_area
 from napari_mumatch.engine.samples import ellipsoid_mesh
 
@@ -67,20 +68,22 @@ def test_medoid_takes_the_majority_and_not_an_outlier():
     assert map_deviation(np.array([3]), np.array([0]), targets, 2.5) == pytest.approx(2.0)
 
 
-def test_a_wrong_hand_map_is_found_and_replaced_by_the_right_one():
+@pytest.mark.parametrize("consensus", ["path", "vertex"])
+def test_a_wrong_hand_map_is_found_and_replaced_by_the_right_one(consensus):
     vertices, scales, truth = collection()
     rng = np.random.default_rng(1)
     maps = {(s, t): noisy(truth[(s, t)], vertices[t], rng) for s, t in itertools.combinations(NAMES, 2)}
     maps[("a", "d")] = mirrored("a", "d", vertices, truth)
     costs = {pair: 0.1 for pair in maps}
     costs[("a", "d")] = 0.5
-    res = consistent_maps(maps, vertices, scales, costs, intermediates=4, gate=0.05)
+    res = consistent_maps(maps, vertices, scales, costs, intermediates=4, gate=0.05, consensus=consensus)
     assert res.replaced == [("a", "d")]
     assert res.deviation[("a", "d")] > 0.3
     assert max(d for p, d in res.deviation.items() if p != ("a", "d")) < 0.03
     err = np.linalg.norm(vertices["d"][res.maps[("a", "d")]] - vertices["d"][truth[("a", "d")]], axis=1)
     before = np.linalg.norm(vertices["d"][maps[("a", "d")]] - vertices["d"][truth[("a", "d")]], axis=1)
-    assert err.mean() < 0.05 * before.mean()  # the consensus of noisy good maps is near the truth
+    # the per-vertex consensus of noisy good maps is near the truth; a path is as noisy as its two legs
+    assert err.mean() < (0.05 if consensus == "vertex" else 0.1) * before.mean()
     for pair in maps:
         if pair != ("a", "d"):
             np.testing.assert_array_equal(res.maps[pair], maps[pair])  # maps within the gate are kept
@@ -106,3 +109,26 @@ def test_pairs_without_enough_intermediates_are_kept_and_marked():
     np.testing.assert_array_equal(res.maps[("a", "b")], maps[("a", "b")])
     with pytest.raises(ValueError, match="at least 2"):
         consistent_maps(maps, vertices, scales, intermediates=1)
+
+
+def test_path_consensus_replaces_a_wrong_map_by_one_whole_composition():
+    """``consensus="path"``: the replacement is the composition that agrees with the others, whole."""
+    vertices, scales, truth = collection()
+    rng = np.random.default_rng(3)
+    maps = {(s, t): truth[(s, t)] for s, t in itertools.combinations(NAMES, 2)}
+    maps[("a", "d")] = mirrored("a", "d", vertices, truth)
+    maps[("b", "d")] = noisy(truth[("b", "d")], vertices["d"], rng, p=0.9)  # one leg noisy: its path loses
+    res = consistent_maps(maps, vertices, scales, intermediates=4, gate=0.05, consensus="path")
+    assert res.replaced == [("a", "d")]
+    np.testing.assert_array_equal(res.maps[("a", "d")], truth[("a", "d")])  # an exact path, not the noisy one
+    by_vertex = consistent_maps(maps, vertices, scales, intermediates=4, gate=0.05, consensus="vertex")
+    assert by_vertex.replaced == res.replaced and by_vertex.deviation == pytest.approx(res.deviation)
+    with pytest.raises(ValueError, match="'vertex' or 'path'"):
+        consistent_maps(maps, vertices, scales, consensus="mean")
+
+
+def test_medoid_map_takes_the_candidate_closest_to_the_others():
+    targets = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [9.0, 0, 0]])
+    cands = [np.array([3, 3]), np.array([0, 1]), np.array([1, 1]), np.array([0, 2])]
+    np.testing.assert_array_equal(medoid_map(cands, targets), [0, 1])
+    np.testing.assert_array_equal(medoid_map(cands[1:3], targets), [0, 1])  # a tie: the earlier one

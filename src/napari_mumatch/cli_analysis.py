@@ -115,7 +115,8 @@ def cmd_consistency(args):
 
     t0 = time.perf_counter()
     cfg = _config(args)
-    values = {k: v for k, v in (("intermediates", args.intermediates), ("gate", args.gate)) if v is not None}
+    values = {k: v for k, v in (("intermediates", args.intermediates), ("gate", args.gate),
+                                ("consensus", args.consensus)) if v is not None}
     if values:
         cfg = cfg.replace("consistency", **values)
     res = _run(args, lambda progress: consistency_of_batch(args.batch, args.output, cfg, force=args.force,
@@ -209,7 +210,8 @@ def register(sub, common) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Every map A -> B of the batch output BATCH_OUT is compared with its compositions A -> C -> B\n"
         "through the K specimens C best matched to both ends; a map further than GATE x sqrt(area) from the\n"
-        "per-vertex consensus (medoid) of itself and those compositions is replaced by the consensus.\n"
+        "per-vertex consensus (medoid) of itself and those compositions is replaced by the composition that\n"
+        "agrees best with the others (consistency.consensus: path), or by the per-vertex consensus (vertex).\n"
         "Writes OUT/<source>__<target>.csv for every pair (the batch's CSV format) and OUT/report.csv\n"
         "(source,target,deviation,replaced,intermediates), then OUT/consistency.json. Needs a batch of all\n"
         "pairs (--all-pairs). 'mumatch analyze DIR -o A --reference R --matches OUT' then analyses the\n"
@@ -220,5 +222,8 @@ def register(sub, common) -> None:
                    help="compositions compared with each map (default consistency.intermediates, 8)")
     s.add_argument("--gate", type=float, metavar="GATE",
                    help="replace maps further than GATE x sqrt(area) from their consensus (default 0.05)")
+    s.add_argument("--consensus", choices=["path", "vertex"],
+                   help="what replaces a map: the composition that agrees best with the others (path, the "
+                   "default) or each vertex's medoid image (vertex)")
     common(s)
     s.set_defaults(func=cmd_consistency)

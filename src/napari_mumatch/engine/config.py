@@ -234,11 +234,15 @@ class ConsistencyConfig:
 
     intermediates: int = param(8, "Compositions A -> C -> B compared with each map A -> B: the specimens C whose two "
                                "legs have the lowest summed distortion.", (2, 10000))
-    gate: float = param(0.05, "A map is replaced by the per-vertex consensus (medoid) of itself and its compositions "
-                        "when it lies further than this from it, on average, in units of sqrt(area of the target) "
-                        "(TEETH, all 666 pairs of 37 teeth: 94 maps replaced, mean landmark error 11.10 -> 6.79; "
+    gate: float = param(0.05, "A map is replaced when it lies further than this, on average, from the per-vertex "
+                        "consensus (medoid) of itself and its compositions, in units of sqrt(area of the target) "
+                        "(TEETH, all 666 pairs of 37 teeth: 94 maps replaced, mean landmark error 11.10 -> 6.70; "
                         "docs/benchmarks.md).",
                         (0.0, 100.0))
+    consensus: str = param("path", "What replaces a map beyond the gate: path (the one composition A -> C -> B "
+                           "closest to the other compositions: a whole, smooth map; TEETH 6.70) or vertex (each "
+                           "vertex's medoid image, mixing paths; TEETH 6.79, and a noisier variance overlay).",
+                           choices=("path", "vertex"))
 
 
 @dataclass

@@ -6,8 +6,10 @@ map agrees with most of those compositions; a map that went wrong (the wrong han
 flipped symmetric shape, a cusp matched to its neighbour) disagrees with all of them,
 which a single pair cannot see. :func:`consistent_maps` compares every map with the
 compositions through its ``intermediates`` best-matched specimens (lowest summed
-distortion of the two legs) and replaces it by their per-vertex consensus when the map
-lies, on average, more than ``gate`` x sqrt(area of the target) from that consensus.
+distortion of the two legs). When the map lies, on average, more than ``gate`` x
+sqrt(area of the target) from their per-vertex consensus, it is replaced: by default by
+the one composition that agrees best with the other compositions (a whole path, so the
+new map is as smooth as the maps it is made of), or by the per-vertex consensus itself.
 Maps within the gate are kept as they were: on TEETH the consensus of the good maps is
 no more precise than the maps themselves (their errors are systematic, shared by every
 path), so only the maps that disagree are changed (docs/benchmarks.md).
@@ -15,7 +17,8 @@ path), so only the maps that disagree are changed (docs/benchmarks.md).
 The consensus of a vertex is the medoid of its candidate images (the direct one and one
 per composition): the candidate with the least summed Euclidean distance to the others,
 in the target file's frame. A medoid, not a mean, so the result is a vertex of the target
-and one bad path cannot drag it.
+and one bad path cannot drag it. The consensus path is the medoid of the compositions as
+whole maps (:func:`medoid_map`).
 
 This is the collection-level idea of auto3dgm (Boyer et al. 2015: maps propagated through
 the collection) in a voting form. No library we use provides it; the arrays are small
@@ -29,7 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["compose", "invert_map", "medoid_images", "map_deviation", "ConsistencyResult", "consistent_maps"]
+__all__ = ["compose", "invert_map", "medoid_images", "medoid_map", "map_deviation", "ConsistencyResult",
+           "consistent_maps"]
 
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -75,7 +79,8 @@ class ConsistencyResult:
     Attributes
     ----------
     maps : dict
-        ``(source, target) -> map`` for every pair given: the consensus where it replaced the map, else the map.
+        ``(source, target) -> map`` for every pair given: the consensus path (or per-vertex consensus) where it
+        replaced the map, else the map.
     deviation : dict
         ``(source, target) -> float``: how far the map lay from its consensus (mean distance / sqrt(area of
         the target)); NaN where fewer than two intermediates were available.
@@ -91,8 +96,24 @@ class ConsistencyResult:
     intermediates: dict = field(default_factory=dict)
 
 
+def medoid_map(candidates, target_vertices: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """The candidate map with the least summed :func:`map_deviation` to the others (ties: the earlier one).
+
+    Unlike :func:`medoid_images`, the result is one whole candidate (e.g. one composition of two
+    smooth maps), so neighbouring vertices keep images from the same path.
+    """
+    n = len(candidates)
+    cost = np.zeros(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = map_deviation(candidates[i], candidates[j], target_vertices, scale)
+            cost[i] += d
+            cost[j] += d
+    return np.asarray(candidates[int(np.argmin(cost))])
+
+
 def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None = None, intermediates: int = 8,
-                    gate: float = 0.05, progress=None) -> ConsistencyResult:
+                    gate: float = 0.05, consensus: str = "path", progress=None) -> ConsistencyResult:
     """Replace the maps of a collection that disagree with their compositions through other specimens.
 
     Parameters
@@ -111,6 +132,12 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
         Compositions per pair (the best-ranked specimens linked to both ends). At least 2 are needed.
     gate : float
         Replace a map when its mean distance from the consensus exceeds ``gate`` x sqrt(area of the target).
+    consensus : {"path", "vertex"}
+        What replaces a map beyond the gate: the one composition with the least summed deviation
+        from the other compositions (:func:`medoid_map`; the map itself, which disagrees with them,
+        left out): a whole path, so the replacement is as smooth as the maps it is made of; or the
+        per-vertex medoid of the map and its compositions (:func:`medoid_images`, which is also what
+        the gate measures against).
     progress : callable(done, total), optional
 
     Returns
@@ -121,6 +148,8 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
     """
     if intermediates < 2:
         raise ValueError(f"intermediates must be at least 2, got {intermediates}.")
+    if consensus not in ("vertex", "path"):
+        raise ValueError(f"consensus must be 'vertex' or 'path', got {consensus!r}.")
     costs = costs or {}
     # int32 indices: a collection of n specimens holds n (n - 1) maps here (both directions)
     given = {tuple(k): np.asarray(v, np.int32) for k, v in maps.items()}
@@ -143,11 +172,11 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
             out.maps[(s, t)], out.deviation[(s, t)] = direct, float("nan")
         else:
             cands = np.stack([direct] + [compose(directed[(s, c)], directed[(c, t)]) for c in via])
-            consensus = medoid_images(cands, vertices[t])
-            dev = map_deviation(direct, consensus, vertices[t], scales[t])
+            consensus_map = medoid_images(cands, vertices[t])
+            dev = map_deviation(direct, consensus_map, vertices[t], scales[t])
             out.deviation[(s, t)] = dev
             if dev > gate:
-                out.maps[(s, t)] = consensus
+                out.maps[(s, t)] = consensus_map if consensus == "vertex" else medoid_map(cands[1:], vertices[t])
                 out.replaced.append((s, t))
             else:
                 out.maps[(s, t)] = direct
