@@ -119,12 +119,18 @@ def test_path_consensus_replaces_a_wrong_map_by_one_whole_composition():
     maps[("a", "d")] = mirrored("a", "d", vertices, truth)
     maps[("b", "d")] = noisy(truth[("b", "d")], vertices["d"], rng, p=0.9)  # one leg noisy: its path loses
     res = consistent_maps(maps, vertices, scales, intermediates=4, gate=0.05, consensus="path")
-    assert res.replaced == [("a", "d")]
+    # a -> d is beyond the gate; b -> d within it, but its paths through c, e, f are exact and agree
+    assert res.replaced == [("a", "d"), ("b", "d")] and res.deviation[("b", "d")] < 0.05
     np.testing.assert_array_equal(res.maps[("a", "d")], truth[("a", "d")])  # an exact path, not the noisy one
+    np.testing.assert_array_equal(res.maps[("b", "d")], truth[("b", "d")])
+    kept = consistent_maps(maps, vertices, scales, intermediates=4, gate=0.05, consensus="path", margin=1.0)
+    assert kept.replaced == [("a", "d")]  # with no room for a more central path, only the gate replaces
     by_vertex = consistent_maps(maps, vertices, scales, intermediates=4, gate=0.05, consensus="vertex")
-    assert by_vertex.replaced == res.replaced and by_vertex.deviation == pytest.approx(res.deviation)
+    assert by_vertex.replaced == [("a", "d")] and by_vertex.deviation == pytest.approx(res.deviation)
     with pytest.raises(ValueError, match="'vertex' or 'path'"):
         consistent_maps(maps, vertices, scales, consensus="mean")
+    with pytest.raises(ValueError, match="margin"):
+        consistent_maps(maps, vertices, scales, margin=1.5)
 
 
 def test_medoid_map_takes_the_candidate_closest_to_the_others():

@@ -125,8 +125,12 @@ def cmd_consistency(args):
     unchecked = sum(d != d for d in res.deviation.values())
     say(args, f"checked {len(res.maps) - unchecked} maps in {time.perf_counter() - t0:.1f} s, replaced "
         f"{len(res.replaced)} -> {dest}")
-    for s, t in res.replaced:
+    beyond = [(s, t) for s, t in res.replaced if res.deviation[(s, t)] > cfg.consistency.gate]
+    for s, t in beyond:
         say(args, f"  replaced {s} -> {t} (it lay {res.deviation[(s, t)]:.3f} sqrt(area) from its consensus)")
+    if len(res.replaced) > len(beyond):
+        say(args, f"  and {len(res.replaced) - len(beyond)} maps within the gate by a more central composition "
+                  f"(report.csv lists them)")
     if unchecked:
         _note(f"{unchecked} of {len(res.maps)} maps had fewer than 2 specimens linked to both ends and were kept "
               f"as they are; match every pair ('mumatch batch DIR -o OUT --all-pairs') to check them all.")
@@ -211,7 +215,8 @@ def register(sub, common) -> None:
         description="Every map A -> B of the batch output BATCH_OUT is compared with its compositions A -> C -> B\n"
         "through the K specimens C best matched to both ends; a map further than GATE x sqrt(area) from the\n"
         "per-vertex consensus (medoid) of itself and those compositions is replaced by the composition that\n"
-        "agrees best with the others (consistency.consensus: path), or by the per-vertex consensus (vertex).\n"
+        "agrees best with the others (consistency.consensus: path), or by the per-vertex consensus (vertex);\n"
+        "with path, a map within the gate is replaced by a composition clearly more central than itself.\n"
         "Writes OUT/<source>__<target>.csv for every pair (the batch's CSV format) and OUT/report.csv\n"
         "(source,target,deviation,replaced,intermediates), then OUT/consistency.json. Needs a batch of all\n"
         "pairs (--all-pairs). 'mumatch analyze DIR -o A --reference R --matches OUT' then analyses the\n"

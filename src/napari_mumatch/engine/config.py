@@ -236,13 +236,16 @@ class ConsistencyConfig:
                                "legs have the lowest summed distortion.", (2, 10000))
     gate: float = param(0.05, "A map is replaced when it lies further than this, on average, from the per-vertex "
                         "consensus (medoid) of itself and its compositions, in units of sqrt(area of the target) "
-                        "(TEETH, all 666 pairs of 37 teeth: 94 maps replaced, mean landmark error 11.10 -> 6.70; "
-                        "docs/benchmarks.md).",
+                        "(TEETH, all 666 pairs of 37 teeth: mean landmark error 11.10 -> 6.60; docs/benchmarks.md).",
                         (0.0, 100.0))
-    consensus: str = param("path", "What replaces a map beyond the gate: path (the one composition A -> C -> B "
-                           "closest to the other compositions: a whole, smooth map; TEETH 6.70) or vertex (each "
-                           "vertex's medoid image, mixing paths; TEETH 6.79, and a noisier variance overlay).",
-                           choices=("path", "vertex"))
+    consensus: str = param("path", "What replaces a map: path (beyond the gate, the composition A -> C -> B "
+                           "closest to the other compositions, as a whole, smooth map; within it, such a composition "
+                           "when it is more central than the map by `margin`) or vertex (beyond the gate only, each "
+                           "vertex's medoid image, mixing paths). TEETH, 666 pairs: 6.60 against 6.79; FAUST 1.69 "
+                           "against 1.79.", choices=("path", "vertex"))
+    margin: float = param(0.1, "With consensus: path, a map within the gate is replaced only by a composition whose "
+                          "summed distance to the other candidates is below (1 - margin) x the map's own (a few "
+                          "compositions of good maps are noisier than the map itself).", (0.0, 1.0))
 
 
 @dataclass

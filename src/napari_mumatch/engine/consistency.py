@@ -6,13 +6,13 @@ map agrees with most of those compositions; a map that went wrong (the wrong han
 flipped symmetric shape, a cusp matched to its neighbour) disagrees with all of them,
 which a single pair cannot see. :func:`consistent_maps` compares every map with the
 compositions through its ``intermediates`` best-matched specimens (lowest summed
-distortion of the two legs). When the map lies, on average, more than ``gate`` x
-sqrt(area of the target) from their per-vertex consensus, it is replaced: by default by
-the one composition that agrees best with the other compositions (a whole path, so the
-new map is as smooth as the maps it is made of), or by the per-vertex consensus itself.
-Maps within the gate are kept as they were: on TEETH the consensus of the good maps is
-no more precise than the maps themselves (their errors are systematic, shared by every
-path), so only the maps that disagree are changed (docs/benchmarks.md).
+distortion of the two legs). A map that lies, on average, more than ``gate`` x
+sqrt(area of the target) from their per-vertex consensus is replaced by the most central
+composition, as a whole map (a path, so the new map is as smooth as the maps it is made
+of). A map within the gate is kept, unless one composition is clearly (by ``margin``) more
+central than the map itself: a good map usually is the most central and stays. With
+``consensus="vertex"``, a map beyond the gate becomes the per-vertex consensus itself and
+every other map is kept (docs/benchmarks.md).
 
 The consensus of a vertex is the medoid of its candidate images (the direct one and one
 per composition): the candidate with the least summed Euclidean distance to the others,
@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["compose", "invert_map", "medoid_images", "medoid_map", "map_deviation", "ConsistencyResult",
-           "consistent_maps"]
+__all__ = ["compose", "invert_map", "medoid_images", "medoid_map", "summed_deviations", "map_deviation",
+           "ConsistencyResult", "consistent_maps"]
 
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -102,6 +102,11 @@ def medoid_map(candidates, target_vertices: np.ndarray, scale: float = 1.0) -> n
     Unlike :func:`medoid_images`, the result is one whole candidate (e.g. one composition of two
     smooth maps), so neighbouring vertices keep images from the same path.
     """
+    return np.asarray(candidates[int(np.argmin(summed_deviations(candidates, target_vertices, scale)))])
+
+
+def summed_deviations(candidates, target_vertices: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """For each candidate map, its summed :func:`map_deviation` to the other candidates."""
     n = len(candidates)
     cost = np.zeros(n)
     for i in range(n):
@@ -109,11 +114,12 @@ def medoid_map(candidates, target_vertices: np.ndarray, scale: float = 1.0) -> n
             d = map_deviation(candidates[i], candidates[j], target_vertices, scale)
             cost[i] += d
             cost[j] += d
-    return np.asarray(candidates[int(np.argmin(cost))])
+    return cost
 
 
 def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None = None, intermediates: int = 8,
-                    gate: float = 0.05, consensus: str = "path", progress=None) -> ConsistencyResult:
+                    gate: float = 0.05, consensus: str = "path", margin: float = 0.1,
+                    progress=None) -> ConsistencyResult:
     """Replace the maps of a collection that disagree with their compositions through other specimens.
 
     Parameters
@@ -133,11 +139,17 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
     gate : float
         Replace a map when its mean distance from the consensus exceeds ``gate`` x sqrt(area of the target).
     consensus : {"path", "vertex"}
-        What replaces a map beyond the gate: the one composition with the least summed deviation
-        from the other compositions (:func:`medoid_map`; the map itself, which disagrees with them,
-        left out): a whole path, so the replacement is as smooth as the maps it is made of; or the
-        per-vertex medoid of the map and its compositions (:func:`medoid_images`, which is also what
-        the gate measures against).
+        ``path``: a map beyond the gate becomes the most central of its compositions as whole maps
+        (:func:`medoid_map`; the map itself, which disagrees with them, has no say); a map within
+        the gate is kept unless one composition is more central than the map itself, among the map
+        and its compositions, by ``margin``. The result is always one whole path, as smooth as the
+        maps it is made of. ``vertex``: a map beyond the gate becomes the per-vertex medoid of
+        itself and its compositions (:func:`medoid_images`, which is also what the gate measures
+        against); the others are kept.
+    margin : float
+        With ``consensus="path"``, a map within the gate is replaced by a composition whose summed
+        deviation from the other candidates is below ``(1 - margin)`` times the map's own. A few
+        compositions of good maps are noisier than the map itself, so the map keeps a head start.
     progress : callable(done, total), optional
 
     Returns
@@ -150,6 +162,8 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
         raise ValueError(f"intermediates must be at least 2, got {intermediates}.")
     if consensus not in ("vertex", "path"):
         raise ValueError(f"consensus must be 'vertex' or 'path', got {consensus!r}.")
+    if not 0.0 <= margin <= 1.0:
+        raise ValueError(f"margin must be between 0 and 1, got {margin}.")
     costs = costs or {}
     # int32 indices: a collection of n specimens holds n (n - 1) maps here (both directions)
     given = {tuple(k): np.asarray(v, np.int32) for k, v in maps.items()}
@@ -175,11 +189,17 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
             consensus_map = medoid_images(cands, vertices[t])
             dev = map_deviation(direct, consensus_map, vertices[t], scales[t])
             out.deviation[(s, t)] = dev
-            if dev > gate:
-                out.maps[(s, t)] = consensus_map if consensus == "vertex" else medoid_map(cands[1:], vertices[t])
-                out.replaced.append((s, t))
+            if consensus == "path" and dev > gate:  # the map has no say
+                chosen = medoid_map(cands[1:], vertices[t])
+            elif consensus == "path":  # the most central composition, if clearly more central than the map
+                central = summed_deviations(cands, vertices[t])
+                j = 1 + int(np.argmin(central[1:]))
+                chosen = cands[j] if central[j] < (1.0 - margin) * central[0] else direct
             else:
-                out.maps[(s, t)] = direct
+                chosen = consensus_map if dev > gate else direct
+            out.maps[(s, t)] = chosen
+            if chosen is not direct and not np.array_equal(chosen, direct):
+                out.replaced.append((s, t))
         if progress is not None:
             progress(i + 1, len(given))
     return out
