@@ -1,6 +1,7 @@
 """Shape analysis of the TEETH collection with the batch's maps and with the maps checked by `mumatch consistency`.
 
     python benchmarks/collection_analysis.py BATCH_OUT [--checked DIR] [--references all|NAME,NAME]
+    python benchmarks/collection_analysis.py BATCH_OUT --hubs K[,K...]
 
 BATCH_OUT is a batch of all 666 TEETH pairs, checked: what
 `python benchmarks/correspondence.py --teeth --methods none --collection DIR` leaves in DIR/teeth
@@ -10,6 +11,11 @@ does (every map taken from the batch, or from BATCH_OUT/consistent where it repl
 superimposed by GPA; printed per reference and on average: how many of the reference's 36 maps
 the check replaced, their mean landmark error (x100, as in benchmarks/correspondence.py), the mean
 per-vertex standard deviation of the GPA (in the teeth's units) and the mean Procrustes distance.
+
+With --hubs, no analysis: for each reference R, the maps a `mumatch batch --reference R --hubs K`
+run would compute (R's pairs, then the K teeth best matched to R against every tooth; the engine
+is deterministic, so they are the stored maps of those pairs) are checked alone, and the mean
+landmark error of R's maps is printed beside that of the check on every pair, in the same run.
 """
 
 from __future__ import annotations
@@ -43,11 +49,54 @@ def analyse(meshes, reference, source, cfg, ev, lm):
             "procrustes": float(res.distances[1:].mean())}
 
 
+def hub_rows(batch_out, manifest, ks, ev, lm):
+    """The reference maps' landmark errors: the batch's, checked on every pair, checked on a hub batch of each K."""
+    from napari_mumatch.engine.consistency import consistent_maps, invert_map
+    from napari_mumatch.engine.hubs import choose_hubs, hub_pairs
+
+    names = sorted(manifest["inputs"])
+    maps, costs = {}, {}
+    for e in manifest["pairs"].values():
+        with np.load(batch_out / e["npz"]) as z:
+            maps[(e["source"], e["target"])] = z["input_map"]
+            costs[(e["source"], e["target"])] = float(z["distortion"])
+    verts = {n: ev.mesh(n).vertices for n in names}
+    scales = {n: ev.scale[n] for n in names}
+
+    def ref_error(ref, mm):
+        out = []
+        for x in names:
+            if x != ref:
+                m = mm[(ref, x)] if (ref, x) in mm else invert_map(mm[(x, ref)], verts[ref])
+                out.append(ev.errors(x, m[lm[ref]], lm[x]).mean())
+        return 100 * float(np.mean(out))
+
+    t0 = time.perf_counter()
+    full = consistent_maps(maps, verts, scales, costs).maps
+    rows = [{"maps": "the batch's", "matches per reference": len(maps), "landmark_x100": np.mean(
+                 [ref_error(r, maps) for r in names])},
+            {"maps": "checked, every pair matched", "matches per reference": len(maps),
+             "landmark_x100": np.mean([ref_error(r, full) for r in names])}]
+    print(f"  every pair checked in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    for k in ks:
+        errs, counts = [], []
+        for ref in names:
+            wanted = {frozenset(p) for p in hub_pairs(names, ref, choose_hubs(manifest, ref, k))}
+            sub = {p: m for p, m in maps.items() if frozenset(p) in wanted}
+            errs.append(ref_error(ref, consistent_maps(sub, verts, scales, costs).maps))
+            counts.append(len(sub))
+        rows.append({"maps": f"checked, hub batch (--hubs {k})", "matches per reference": float(np.mean(counts)),
+                     "landmark_x100": float(np.mean(errs))})
+        print(table([rows[-1]]), flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("batch", type=Path, help="a checked batch of all TEETH pairs")
     ap.add_argument("--checked", type=Path, help="the 'mumatch consistency' output (default BATCH_OUT/consistent)")
     ap.add_argument("--references", default="all", help="'all' or comma-separated tooth names")
+    ap.add_argument("--hubs", help="comma-separated K: check hub batches instead of analysing (see above)")
     args = ap.parse_args()
     checked = args.checked or args.batch / "consistent"
     manifest = bt.read_manifest(args.batch)
@@ -57,6 +106,10 @@ def main():
     _, paths, lm = teeth_pairs()
     ev = Evaluator(paths)
     meshes = need_shared("teeth") / "meshes"
+    if args.hubs:
+        print(machine())
+        print(table(hub_rows(args.batch, manifest, [int(k) for k in args.hubs.split(",")], ev, lm)))
+        return
     refs = sorted(manifest["inputs"]) if args.references == "all" else args.references.split(",")
     print(machine())
     rows, t0 = [], time.perf_counter()

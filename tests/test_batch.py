@@ -452,3 +452,29 @@ def csv_rows(path):
 
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def test_hub_batch_matches_the_reference_then_its_best_matched_specimens_to_all(tmp_path, capsys):
+    """``--reference a --hubs 2``: a's pairs, then the two specimens best matched to a against every other."""
+    from napari_mumatch.engine import hubs
+
+    folder, cfg_file = make_folder(tmp_path, "abcde")
+    out, cfg = tmp_path / "out", load_config(cfg_file)
+    result = hubs.run_hub_batch(folder, out, "a", 2, cfg)
+    m = result.manifest
+    ref = {e["target"]: e["distortion"] for e in m["pairs"].values() if e["source"] == "a"}
+    best = sorted(ref, key=lambda n: (ref[n], n))[:2]
+    assert set(ref) == set("bcde") and m["pairs_mode"] == ["hubs", f"reference a, hubs {' '.join(best)}"]
+    expected = {frozenset(("a", n)) for n in "bcde"} | {frozenset((h, n)) for h in best for n in "bcde" if n != h}
+    assert {frozenset((e["source"], e["target"])) for e in m["pairs"].values()} == expected  # 4 + 3 + 2
+    assert all(e["status"] == "done" for e in m["pairs"].values()) and (result.done, result.skipped) == (9, 0)
+    again = hubs.run_hub_batch(folder, out, "a", 2, cfg)  # a rerun computes nothing
+    assert (again.done, again.skipped) == (0, 9)
+    assert main(["consistency", str(out), "-q"]) == 0  # each reference map is checked through the hubs
+    rows = {(r["source"], r["target"]): r for r in csv_rows(out / "consistent" / "report.csv")}
+    for x in set("bcde") - set(best):
+        assert set(rows[("a", x)]["intermediates"].split()) == set(best) and rows[("a", x)]["deviation"] != ""
+    assert main(["batch", str(folder), "-o", str(tmp_path / "o2"), "--all-pairs", "--hubs", "2"]) == 2
+    assert "--hubs K needs --reference NAME" in capsys.readouterr().err
+    assert main(["batch", str(folder), "-o", str(tmp_path / "o2"), "--reference", "a", "--hubs", "0"]) == 2
+    assert "at least 1 hub" in capsys.readouterr().err

@@ -258,6 +258,10 @@ def cmd_batch(args):
                            "PAIRS.csv (or --status OUT alone).")
     spec = (("reference", args.reference) if args.reference is not None else ("all", None) if args.all_pairs
             else ("csv", args.pairs))
+    if args.hubs is not None and args.reference is None:
+        raise MumatchError("--hubs K needs --reference NAME (the hubs are the specimens best matched to it).")
+    if args.hubs is not None and args.hubs < 1:
+        raise MumatchError(f"--hubs needs at least 1 hub, got {args.hubs}.")
     cfg = _config(args)
     if args.dfm and not Path(args.dfm).is_file():
         raise MumatchError(f"--dfm {args.dfm}: no such model file.")
@@ -267,8 +271,11 @@ def cmd_batch(args):
 
     def progress(event, name, entry):
         nonlocal bar, failures
-        if event == "start":
-            bar = Progress(int(name), "pairs", args.quiet, unit="pair")
+        if event == "start":  # twice with --hubs: the reference's pairs, then the hubs'
+            if bar is not None:
+                bar.close()
+            bar = Progress(int(name), "pairs" if bar is None or args.hubs is None else "hub pairs", args.quiet,
+                           unit="pair")
             return
         if event == "prepared":
             return
@@ -280,8 +287,15 @@ def cmd_batch(args):
         try:
             if args.dashboard:
                 say(args, f"dask dashboard: {cluster.dashboard_address(client)}")
-            result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
-                                     force=args.force, progress=progress, lock=lock)
+            if args.hubs is not None:
+                from .engine.hubs import run_hub_batch
+
+                result = run_hub_batch(args.folder, args.output, args.reference, args.hubs, cfg, client=client,
+                                       model=args.dfm, force=args.force, progress=progress, lock=lock)
+                say(args, f"hubs: {result.manifest['pairs_mode'][1].split('hubs ', 1)[1]}")
+            else:
+                result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
+                                         force=args.force, progress=progress, lock=lock)
         finally:
             if bar is not None:
                 bar.close()
@@ -415,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", metavar="NAME", help="match NAME (a file stem) to every other mesh")
     s.add_argument("--all-pairs", action="store_true", help="match every unordered pair once (source = first by name)")
     s.add_argument("--pairs", metavar="PAIRS.csv", help="CSV with columns source,target (file stems)")
+    s.add_argument("--hubs", type=int, metavar="K", help="with --reference: then match the K specimens best matched "
+                   "to the reference to every other mesh, so that 'mumatch consistency OUT' can check the reference's "
+                   "maps (about (K + 1) n matches instead of n (n - 1) / 2)")
     s.add_argument("--workers", type=int, default=2, metavar="N", help="local worker processes (default 2)")
     s.add_argument("--scheduler", metavar="ADDRESS", help="use a running dask scheduler (e.g. tcp://host:8786) instead")
     s.add_argument("--dashboard", action="store_true", help="print the dask dashboard address (served if bokeh is "

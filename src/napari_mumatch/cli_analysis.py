@@ -219,8 +219,8 @@ def register(sub, common) -> None:
         "with path, a map within the gate is replaced by a composition clearly more central than itself.\n"
         "Writes OUT/<source>__<target>.csv for every pair (the batch's CSV format) and OUT/report.csv\n"
         "(source,target,deviation,replaced,intermediates), then OUT/consistency.json. Needs a batch of all\n"
-        "pairs (--all-pairs). 'mumatch analyze DIR -o A --reference R --matches OUT' then analyses the\n"
-        "collection with the checked maps. See docs/batch.md.")
+        "pairs (--all-pairs) or a hub batch (--reference R --hubs K). 'mumatch analyze DIR -o A --reference R\n"
+        "--matches OUT' then analyses the collection with the checked maps. See docs/batch.md.")
     s.add_argument("batch", metavar="BATCH_OUT", help="output folder of 'mumatch batch'")
     s.add_argument("-o", "--output", metavar="OUT", help="output folder (default BATCH_OUT/consistent)")
     s.add_argument("--intermediates", type=int, metavar="K",

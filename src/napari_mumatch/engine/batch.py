@@ -124,6 +124,11 @@ def pairs_for(folder, pairs_spec) -> tuple[dict[str, Path], list[tuple[str, str]
         pairs = all_pairs(meshes)
     elif mode == "csv":
         pairs = read_pairs_csv(arg, meshes)
+    elif mode == "hubs":  # built by .hubs.hub_pairs: the reference's pairs and the hubs' pairs
+        missing = sorted({n for p in arg["pairs"] for n in p} - set(meshes))
+        if missing:
+            raise MumatchError(f"{folder}: no mesh named {_few(missing)} (file stems: {_few(meshes)}).")
+        pairs = [tuple(p) for p in arg["pairs"]]
     else:
         raise MumatchError(f"unknown pairs mode {mode!r}.")
     if not pairs:
@@ -406,9 +411,10 @@ class BatchResult:
 def plan(folder, out, pairs_spec, config: Config, model: str | None = None, force: bool = False):
     """Build the manifest of this run and the list of pairs to compute.
 
-    ``pairs_spec`` is ``("reference", NAME)``, ``("all", None)`` or ``("csv", PATH)``.
-    Returns ``(manifest, meshes, todo)``; ``todo`` lists pair names whose result is missing,
-    failed or stale (all of them with ``force``).
+    ``pairs_spec`` is ``("reference", NAME)``, ``("all", None)``, ``("csv", PATH)`` or
+    ``("hubs", {"reference", "hubs", "pairs"})`` (:mod:`.hubs`). Returns ``(manifest, meshes,
+    todo)``; ``todo`` lists pair names whose result is missing, failed or stale (all of them with
+    ``force``).
     """
     out = Path(out)
     meshes, pairs = pairs_for(folder, pairs_spec)
@@ -439,7 +445,8 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
         todo.append(name)
     manifest = {
         "format": MANIFEST_FORMAT, "folder": str(Path(folder).resolve()),
-        "pairs_mode": [mode, str(arg) if arg else None],
+        "pairs_mode": [mode, (f"reference {arg['reference']}, hubs {' '.join(arg['hubs'])}" if mode == "hubs"
+                              else str(arg) if arg else None)],
         "config": config.to_dict(), "cache_folder": config.cache.folder, "versions": versions,
         "dfm_model": {"path": str(model), "sha256": model_hash} if model else None,
         "inputs": {n: {"file": str(meshes[n].resolve()), "sha256": hashes[n]} for n in used},
@@ -503,7 +510,8 @@ def iter_batch(folder, out, pairs_spec, config: Config | None = None, client=Non
         Output folder: ``pairs/<source>__<target>.csv|.npz``, ``manifest.json``, ``.lock``, and
         ``cache/`` unless ``config.cache.folder`` names another (shared) cache folder.
     pairs_spec : tuple
-        ``("reference", NAME)``, ``("all", None)`` or ``("csv", PATH)``.
+        ``("reference", NAME)``, ``("all", None)``, ``("csv", PATH)`` or ``("hubs", {...})``
+        (:func:`.hubs.run_hub_batch` builds it).
     config : Config, optional
     client : distributed.Client, optional
         Where tasks run (see :func:`.cluster.make_client`). None runs every task here, one after the
