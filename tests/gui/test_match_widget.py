@@ -89,6 +89,52 @@ def test_match_surfaces_stops_when_asked(meshes, config):
         run_to_end(gen)
 
 
+def test_hub_check_replaces_a_wrong_reference_map(config, monkeypatch):
+    """``hubs=2``: a reference map spoilt to the mirror image of the truth is found through the hubs and
+    replaced by a path; without the check the analysis keeps the spoilt map."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    import napari_mumatch.engine.match as engine_match
+    from napari_mumatch.engine.mesh import Mesh, surface_area
+    from napari_mumatch.engine.samples import bumpy_shape
+
+    sphere = ellipsoid_mesh((1, 1, 1), 3)
+    base = bumpy_shape(sphere.vertices)  # asymmetric: one right map; all copies share the vertex order
+    cells = [Mesh(base * [1 + 0.06 * k, 1 - 0.04 * k, 1 + 0.03 * k], sphere.faces, name=f"cell{k}") for k in range(5)]
+    mirror = cKDTree(base).query(base * [-1, 1, 1])[1]
+    real = engine_match.match
+
+    def spoilt(a, b, cfg, **kw):
+        c = real(a, b, cfg, **kw)
+        return dataclasses.replace(c, input_map=mirror) if (a.name, b.name) == ("cell0", "cell2") else c
+
+    monkeypatch.setattr(engine_match, "match", spoilt)
+    truth = np.arange(len(base))
+
+    def error(m, name):  # mean distance to the true image / sqrt(area)
+        v = cells[int(name[-1])].vertices
+        return np.linalg.norm(v[m] - v[truth], axis=1).mean() / np.sqrt(surface_area(v, sphere.faces))
+
+    items, plain = run_to_end(match_surfaces(cells[0], cells[1:], config))
+    assert plain.checked == [] and error(plain.result.correspondences["cell2"].input_map, "cell2") > 0.3
+    items, record = run_to_end(match_surfaces(cells[0], cells[1:], config, hubs=2))
+    checking = [p for p in items if p.stage == "checking"]
+    assert len(checking) == 5 and checking[-1].done == checking[-1].total == 5  # 3 + 2 hub pairs
+    assert "cell2" in record.checked
+    corr = record.result.correspondences["cell2"]
+    assert error(corr.input_map, "cell2") < 0.05 and not corr.reflected
+    # what the analysis uses: the resampled map, each reference vertex at its true place on cell2
+    ref = record.result.reference
+    scale = lambda k: np.array([1 + 0.06 * k, 1 - 0.04 * k, 1 + 0.03 * k])  # noqa: E731
+    placed = record.result.corresponded[record.result.names.index("cell2")]
+    assert np.linalg.norm(placed - ref.vertices * scale(2) / scale(0), axis=1).mean() < 0.05 * np.sqrt(ref.area)
+    for name in set(record.targets) - set(record.checked):  # the others as matched
+        np.testing.assert_array_equal(record.result.correspondences[name].input_map,
+                                      plain.result.correspondences[name].input_map)
+
+
 def test_aligned_shapes_are_at_mean_size(meshes, config):
     _, record = run_to_end(match_surfaces(meshes[0], meshes[1:], config))
     aligned = aligned_shapes(record.result)

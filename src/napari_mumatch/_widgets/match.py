@@ -52,11 +52,13 @@ class MatchSettings:
     k_max: int = _MATCH.k_max
     w_orient: float = _MATCH.w_orient
     rigid_starts: bool = _MATCH.rigid_starts
+    hubs: int = 0  # check the maps through this many hubs (engine.hubs.check_reference_maps); 0 = off
 
 
 @dataclass
 class Progress:
-    """One step of :func:`match_surfaces`: ``done`` of ``total`` in ``stage`` ("preparing" or "matching")."""
+    """One step of :func:`match_surfaces`: ``done`` of ``total`` in ``stage`` ("preparing", "matching" or
+    "checking")."""
 
     stage: str
     done: int
@@ -76,6 +78,7 @@ class MatchRecord:
     inputs: dict  # name -> engine.mesh.Mesh (the layers' own vertices and faces at match time)
     config: Config
     key: str = field(default_factory=lambda: uuid.uuid4().hex)
+    checked: list = field(default_factory=list)  # targets whose map the hub check replaced
 
     @property
     def reference(self) -> str:
@@ -105,14 +108,17 @@ def layer_mesh(layer):
                 name=layer.name)
 
 
-def match_surfaces(reference, targets: list, config: Config, stop: Optional[threading.Event] = None):
+def match_surfaces(reference, targets: list, config: Config, stop: Optional[threading.Event] = None,
+                   hubs: int = 0):
     """Prepare every mesh (cached) and match each target to ``reference``, yielding :class:`Progress`.
 
     A generator; its return value is a :class:`MatchRecord`. It does what
     :func:`.engine.collection.match_collection` does (one engine ``match`` per
     pair, then ``analyse``), pair by pair here so that progress is yielded and
     ``stop`` is checked between pairs without a helper thread. A pair that fails
-    is kept in ``result.failures``; the others go on.
+    is kept in ``result.failures``; the others go on. With ``hubs`` > 0 and at least
+    three targets, the maps are then checked through that many hubs
+    (:func:`check_maps`) before the analysis.
 
     Raises
     ------
@@ -153,8 +159,33 @@ def match_surfaces(reference, targets: list, config: Config, stop: Optional[thre
     yield Progress("matching", len(prepared), len(prepared), "")
     if not corrs:
         raise MumatchError("no surface could be matched to the reference: " + "; ".join(failures.values()))
+    inputs = {m.name: m for m in meshes}
+    corrs, checked = yield from check_maps(ref, prepared, corrs, inputs, config, hubs, stop)
     result = analyse(ref, prepared, corrs, failures)
-    return MatchRecord(result, {m.name: m for m in meshes}, config)
+    return MatchRecord(result, inputs, config, checked=checked)
+
+
+def check_maps(ref, prepared: dict, corrs: dict, inputs: dict, config: Config, hubs: int,
+               stop: Optional[threading.Event] = None):
+    """The reference's maps checked through ``hubs`` hubs (:func:`.engine.hubs.check_reference_maps`),
+    yielding :class:`Progress` ("checking" per hub pair); returns ``(corrs, replaced names)``.
+
+    Does nothing (returns the maps as given) with ``hubs`` 0 or fewer than three matched targets:
+    each map needs at least two compositions through other targets.
+    """
+    if hubs <= 0 or len(corrs) < 3:
+        return corrs, []
+    from ..engine.hubs import check_reference_maps
+
+    stop = stop if stop is not None else threading.Event()
+    gen = check_reference_maps(ref, {n: prepared[n] for n in corrs}, corrs, inputs, min(hubs, len(corrs) - 1),
+                               config, stop.is_set)
+    try:
+        while True:
+            done, total, name = next(gen)
+            yield Progress("checking", done, total, name)
+    except StopIteration as end:
+        return end.value
 
 
 def _units(layer) -> str:
@@ -342,11 +373,18 @@ class MatchWidget(WorkerRunner, Container):
                                       tooltip="Weight of the orientation term (0 = off).")
         self._rigid = CheckBox(value=_MATCH.rigid_starts, text="Rigid starts",
                                tooltip="Also start from rigid alignments; the lowest-distortion start wins.")
+        self._hubs = SpinBox(value=0, min=0, max=50, label="Check with hubs",
+                             tooltip="0 = off. Else also match this many hubs (the targets best matched to the "
+                                     "reference) to every other target, and replace a reference map that "
+                                     "disagrees with its paths through the hubs (a wrong hand, a flip), as "
+                                     "`mumatch consistency` does; 8 is a good value. Needs 3 or more targets; "
+                                     "costs about K more matches per target.")
         self._results = FileEdit(mode="d", value=None, label="Results folder",
                                  tooltip="Optional. Run through the batch engine (as `mumatch batch`), keeping each "
                                          "pair's CSV and NPZ and a manifest in this folder: running again with the "
                                          "same surfaces and settings recomputes nothing. Empty: results in memory.")
-        self._advanced = Container(widgets=[self._k, self._k_max, self._w_orient, self._rigid, self._results],
+        self._advanced = Container(widgets=[self._k, self._k_max, self._w_orient, self._rigid, self._hubs,
+                                            self._results],
                                    label="Advanced",
                                    tooltip="More matching parameters (see `mumatch config --dump`).")
         self._show_aligned = CheckBox(value=False, text="Show aligned individuals",
@@ -382,7 +420,8 @@ class MatchWidget(WorkerRunner, Container):
 
         box = QCollapsible("Advanced")
         box.setToolTip(self._advanced.tooltip)
-        box.toggleButton().setToolTip("Show or hide more matching parameters (k, k max, w orient, rigid starts).")
+        box.toggleButton().setToolTip("Show or hide more matching parameters (k, k max, w orient, rigid starts, "
+                                      "the hub check, a results folder).")
         box.addWidget(self._advanced.native)
         layout = self.native.layout()
         layout.insertWidget(layout.indexOf(self._show_aligned.native), box)
@@ -468,7 +507,7 @@ class MatchWidget(WorkerRunner, Container):
         return MatchSettings(n_vertices=int(self._n.value), pmf=bool(self._pmf.value),
                              reflection=str(self._reflection.value), k=int(self._k.value),
                              k_max=int(self._k_max.value), w_orient=float(self._w_orient.value),
-                             rigid_starts=bool(self._rigid.value))
+                             rigid_starts=bool(self._rigid.value), hubs=int(self._hubs.value))
 
     # ------------------------------------------------------------- running
 
@@ -490,12 +529,13 @@ class MatchWidget(WorkerRunner, Container):
             return
         run = _Run(reference=ref.name)
         folder = self.results_folder
+        hubs = int(self._hubs.value)
         if folder is None:
-            gen = match_surfaces(reference, meshes, config, run.stop)
+            gen = match_surfaces(reference, meshes, config, run.stop, hubs=hubs)
         else:
             from .match_batch import match_surfaces_batch
 
-            gen = match_surfaces_batch(reference, meshes, config, folder, run.stop)
+            gen = match_surfaces_batch(reference, meshes, config, folder, run.stop, hubs=hubs)
         self._launch(run, match_layer_data(gen, layer_frame(ref), bool(self._show_aligned.value)))
 
     def _on_returned(self, run: _Run, result):
@@ -514,7 +554,9 @@ class MatchWidget(WorkerRunner, Container):
         if ref_layer is not None:
             ref_layer.metadata["mumatch"] = {"targets": record.targets, "record": record.key}
         n_ok, n_bad = len(record.targets), len(record.result.failures)
-        self._status.value = f"{n_ok} pair(s) matched" + (f", {n_bad} failed." if n_bad else ".")
+        self._status.value = (f"{n_ok} pair(s) matched" + (f", {n_bad} failed" if n_bad else "")
+                              + (f"; {len(record.checked)} map(s) replaced by the hub check: "
+                                 f"{', '.join(record.checked)}." if record.checked else "."))
         self.add_result_layers(record, ref_layer, layer_data)
 
     def _layer(self, name):

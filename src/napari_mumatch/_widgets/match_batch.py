@@ -19,7 +19,7 @@ from typing import Optional
 
 from ..engine.config import Config
 from ..engine.errors import CancelledError, MumatchError
-from .match import MatchRecord, Progress
+from .match import MatchRecord, Progress, check_maps
 
 
 def batch_names(meshes) -> dict[str, str]:
@@ -70,12 +70,14 @@ def _holds(path: Path, mesh) -> bool:
             and np.array_equal(old.vertices, mesh.vertices) and np.array_equal(old.faces, mesh.faces))
 
 
-def match_surfaces_batch(reference, targets: list, config: Config, folder, stop: Optional[threading.Event] = None):
+def match_surfaces_batch(reference, targets: list, config: Config, folder, stop: Optional[threading.Event] = None,
+                         hubs: int = 0):
     """:func:`.match.match_surfaces` through ``engine.batch`` with its files in ``folder``.
 
     Yields :class:`Progress` ("preparing" per mesh prepared, "matching" per pair finished;
     pairs already done in ``folder`` are skipped) and returns a :class:`MatchRecord` whose
-    correspondences are those stored in ``FOLDER/results/pairs/``.
+    correspondences are those stored in ``FOLDER/results/pairs/`` (with ``hubs``, checked as in
+    :func:`.match.check_maps`; the hub pairs are matched in memory and not stored).
 
     Raises
     ------
@@ -139,4 +141,6 @@ def match_surfaces_batch(reference, targets: list, config: Config, folder, stop:
     yield Progress("matching", len(meshes) - 1, len(meshes) - 1, "")
     if not corrs:
         raise MumatchError("no surface could be matched to the reference: " + "; ".join(failures.values()))
-    return MatchRecord(analyse(ref, prepared, corrs, failures), {m.name: m for m in meshes}, config)
+    inputs = {m.name: m for m in meshes}
+    corrs, checked = yield from check_maps(ref, prepared, corrs, inputs, run_config, hubs, stop)
+    return MatchRecord(analyse(ref, prepared, corrs, failures), inputs, config, checked=checked)

@@ -9,6 +9,9 @@ specimen: about n (K + 1) matches. Each map ``R -> X`` then has the K hubs as in
 
 On TEETH (37 molars, docs/benchmarks.md), K = 8 takes 288 matches instead of 666, and the
 check brings the reference's maps from 11.13 to 6.71 (every pair matched: 6.61).
+
+:func:`check_reference_maps` does the same in memory, for matches already made to a
+reference (the napari "Match to reference" widget's "Check with hubs" option).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from pathlib import Path
 
 from .errors import MumatchError
 
-__all__ = ["choose_hubs", "hub_pairs", "run_hub_batch"]
+__all__ = ["choose_hubs", "hub_pairs", "run_hub_batch", "check_reference_maps"]
 
 
 def choose_hubs(manifest: dict, reference: str, k: int) -> list[str]:
@@ -28,11 +31,12 @@ def choose_hubs(manifest: dict, reference: str, k: int) -> list[str]:
     return [name for _, name in sorted(done)[:k]]
 
 
-def hub_pairs(names, reference: str, hubs) -> list[tuple[str, str]]:
+def hub_pairs(names, reference, hubs) -> list[tuple[str, str]]:
     """``(reference, x)`` for every other name, then ``(hub, x)`` for every hub and every name but the
-    reference and the hub; a pair of two hubs once (the earlier hub first)."""
+    reference and the hub; a pair of two hubs once (the earlier hub first). With ``reference``
+    None, the hubs' pairs only."""
     names = list(names)
-    pairs = [(reference, n) for n in names if n != reference]
+    pairs = [] if reference is None else [(reference, n) for n in names if n != reference]
     seen = {frozenset(p) for p in pairs}
     for h in hubs:
         for n in names:
@@ -77,3 +81,65 @@ def run_hub_batch(folder, out, reference: str, k: int, config=None, client=None,
     second.done += first.done
     second.skipped -= first.done
     return second
+
+
+def check_reference_maps(reference, prepared: dict, corrs: dict, inputs: dict, k: int, config=None, stop=None):
+    """Check the maps of ``reference`` to every specimen through ``k`` hubs, in memory; a generator.
+
+    The hubs are the ``k`` specimens whose map from the reference has the lowest distortion; each
+    is matched to every other specimen, then :func:`.consistency.consistent_maps` (options in
+    ``config.consistency``) checks the reference's maps through them, at the files' resolution.
+    Yields ``(done, total, name)`` after each hub pair and returns ``(corrs, replaced)``: a new
+    dict with the replaced maps as :func:`.checked.checked_correspondence` (the others as given)
+    and the names of the specimens whose map was replaced.
+
+    Parameters
+    ----------
+    reference : PreparedMesh
+    prepared, corrs : dict
+        ``name -> PreparedMesh`` and ``name -> Correspondence`` (reference -> name) of the specimens.
+    inputs : dict
+        ``name -> Mesh`` as given (the reference's included): the files' or layers' own vertices.
+    k : int
+    config : Config, optional
+    stop : callable() -> bool, optional
+        Polled before each hub pair; True raises :class:`.errors.CancelledError`.
+    """
+    import numpy as np
+
+    from .checked import checked_correspondence
+    from .config import Config
+    from .consistency import consistent_maps
+    from .errors import CancelledError
+    from .match import match
+    from .mesh import surface_area
+
+    config = config or Config()
+    names = sorted(corrs)
+    hubs = sorted(names, key=lambda n: (corrs[n].distortion, n))[:k]
+    todo = hub_pairs(names, None, hubs)  # no reference among the names: the hubs' pairs only
+    ref = reference.name
+    maps = {(ref, n): corrs[n].input_map for n in names}
+    costs = {(ref, n): corrs[n].distortion for n in names}
+    for i, (h, n) in enumerate(todo):
+        if stop is not None and stop():
+            raise CancelledError(f"cancelled after {i} of {len(todo)} hub pairs.")
+        try:
+            c = match(prepared[h], prepared[n], config)
+            maps[(h, n)], costs[(h, n)] = c.input_map, c.distortion
+        except MumatchError:
+            pass  # one link fewer: the check works with what it has
+        yield i + 1, len(todo), n
+    everyone = [ref] + names
+    verts = {n: np.asarray(inputs[n].vertices, float) for n in everyone}
+    scales = {n: float(np.sqrt(surface_area(verts[n], inputs[n].faces))) for n in everyone}
+    cc = config.consistency
+    res = consistent_maps(maps, verts, scales, costs, intermediates=cc.intermediates, gate=cc.gate,
+                          consensus=cc.consensus, margin=cc.margin)
+    out, replaced = dict(corrs), []
+    for s, t in res.replaced:
+        if s == ref:
+            out[t] = checked_correspondence(res.maps[(s, t)], reference, prepared[t], verts[ref], verts[t], config,
+                                            deviation=res.deviation[(s, t)])
+            replaced.append(t)
+    return out, replaced
