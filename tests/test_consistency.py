@@ -138,3 +138,21 @@ def test_medoid_map_takes_the_candidate_closest_to_the_others():
     cands = [np.array([3, 3]), np.array([0, 1]), np.array([1, 1]), np.array([0, 2])]
     np.testing.assert_array_equal(medoid_map(cands, targets), [0, 1])
     np.testing.assert_array_equal(medoid_map(cands[1:3], targets), [0, 1])  # a tie: the earlier one
+
+
+def test_maps_that_disagree_too_much_are_all_kept():
+    """Half the maps scrambled: no consensus to trust, so nothing is replaced (``refused``)."""
+    vertices, scales, truth = collection()
+    rng = np.random.default_rng(4)
+    pairs = list(itertools.combinations(NAMES, 2))
+    maps = {(s, t): rng.permutation(truth[(s, t)]) if i % 2 else truth[(s, t)] for i, (s, t) in enumerate(pairs)}
+    res = consistent_maps(maps, vertices, scales, intermediates=4)
+    assert res.refused and res.replaced == [] and res.disagreeing > 0.3
+    for pair in maps:
+        np.testing.assert_array_equal(res.maps[pair], maps[pair])
+    allowed = consistent_maps(maps, vertices, scales, intermediates=4, max_disagreeing=1.0)
+    assert not allowed.refused and allowed.replaced and allowed.disagreeing == res.disagreeing
+    one_wrong = dict((p, truth[p]) for p in pairs)
+    one_wrong[("a", "d")] = mirrored("a", "d", vertices, truth)
+    few = consistent_maps(one_wrong, vertices, scales, intermediates=4)
+    assert not few.refused and few.disagreeing == pytest.approx(1 / 15) and few.replaced == [("a", "d")]

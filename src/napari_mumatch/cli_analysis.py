@@ -131,6 +131,10 @@ def cmd_consistency(args):
     if len(res.replaced) > len(beyond):
         say(args, f"  and {len(res.replaced) - len(beyond)} maps within the gate by a more central composition "
                   f"(report.csv lists them)")
+    if res.refused:
+        _note(f"{100 * res.disagreeing:.0f} % of the maps lie beyond the gate: too many for a consensus (symmetric "
+              f"shapes matched to different symmetric solutions?); every map was kept as matched "
+              f"(consistency.max_disagreeing {cfg.consistency.max_disagreeing}).")
     if unchecked:
         _note(f"{unchecked} of {len(res.maps)} maps had fewer than 2 specimens linked to both ends and were kept "
               f"as they are; match every pair ('mumatch batch DIR -o OUT --all-pairs') to check them all.")

@@ -133,6 +133,10 @@ def test_hub_check_replaces_a_wrong_reference_map(config, monkeypatch):
     for name in set(record.targets) - set(record.checked):  # the others as matched
         np.testing.assert_array_equal(record.result.correspondences[name].input_map,
                                       plain.result.correspondences[name].input_map)
+    strict = config.replace("consistency", max_disagreeing=0.0)  # any disagreement: no consensus to trust
+    items, kept = run_to_end(match_surfaces(cells[0], cells[1:], strict, hubs=2))
+    assert kept.checked == [] and "too many for a consensus" in kept.check_note
+    np.testing.assert_array_equal(kept.result.correspondences["cell2"].input_map, mirror)
 
 
 def test_aligned_shapes_are_at_mean_size(meshes, config):

@@ -79,6 +79,7 @@ class MatchRecord:
     config: Config
     key: str = field(default_factory=lambda: uuid.uuid4().hex)
     checked: list = field(default_factory=list)  # targets whose map the hub check replaced
+    check_note: str = ""  # why the hub check kept every map, when it refused to replace any
 
     @property
     def reference(self) -> str:
@@ -160,21 +161,22 @@ def match_surfaces(reference, targets: list, config: Config, stop: Optional[thre
     if not corrs:
         raise MumatchError("no surface could be matched to the reference: " + "; ".join(failures.values()))
     inputs = {m.name: m for m in meshes}
-    corrs, checked = yield from check_maps(ref, prepared, corrs, inputs, config, hubs, stop)
+    corrs, checked, note = yield from check_maps(ref, prepared, corrs, inputs, config, hubs, stop)
     result = analyse(ref, prepared, corrs, failures)
-    return MatchRecord(result, inputs, config, checked=checked)
+    return MatchRecord(result, inputs, config, checked=checked, check_note=note)
 
 
 def check_maps(ref, prepared: dict, corrs: dict, inputs: dict, config: Config, hubs: int,
                stop: Optional[threading.Event] = None):
     """The reference's maps checked through ``hubs`` hubs (:func:`.engine.hubs.check_reference_maps`),
-    yielding :class:`Progress` ("checking" per hub pair); returns ``(corrs, replaced names)``.
+    yielding :class:`Progress` ("checking" per hub pair); returns ``(corrs, replaced names, note)``.
 
     Does nothing (returns the maps as given) with ``hubs`` 0 or fewer than three matched targets:
-    each map needs at least two compositions through other targets.
+    each map needs at least two compositions through other targets. ``note`` says why every map
+    was kept when the maps disagreed too much for a consensus, else it is empty.
     """
     if hubs <= 0 or len(corrs) < 3:
-        return corrs, []
+        return corrs, [], ""
     from ..engine.hubs import check_reference_maps
 
     stop = stop if stop is not None else threading.Event()
@@ -185,7 +187,10 @@ def check_maps(ref, prepared: dict, corrs: dict, inputs: dict, config: Config, h
             done, total, name = next(gen)
             yield Progress("checking", done, total, name)
     except StopIteration as end:
-        return end.value
+        corrs, replaced, res = end.value
+    note = (f"hub check: {100 * res.disagreeing:.0f} % of the maps disagree with their paths through the hubs, too "
+            f"many for a consensus (symmetric shapes?); every map kept as matched." if res.refused else "")
+    return corrs, replaced, note
 
 
 def _units(layer) -> str:
@@ -548,6 +553,8 @@ class MatchWidget(WorkerRunner, Container):
         record, layer_data = result
         for name, message in record.result.failures.items():
             show_warning(f"{name}: {message}")
+        if record.check_note:
+            show_warning(record.check_note)
         self.record = record
         RECORDS[record.key] = record
         ref_layer = self._layer(record.reference)
@@ -556,7 +563,8 @@ class MatchWidget(WorkerRunner, Container):
         n_ok, n_bad = len(record.targets), len(record.result.failures)
         self._status.value = (f"{n_ok} pair(s) matched" + (f", {n_bad} failed" if n_bad else "")
                               + (f"; {len(record.checked)} map(s) replaced by the hub check: "
-                                 f"{', '.join(record.checked)}." if record.checked else "."))
+                                 f"{', '.join(record.checked)}." if record.checked else
+                                 "; the hub check kept every map (see the warning)." if record.check_note else "."))
         self.add_result_layers(record, ref_layer, layer_data)
 
     def _layer(self, name):

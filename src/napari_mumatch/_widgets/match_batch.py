@@ -142,5 +142,5 @@ def match_surfaces_batch(reference, targets: list, config: Config, folder, stop:
     if not corrs:
         raise MumatchError("no surface could be matched to the reference: " + "; ".join(failures.values()))
     inputs = {m.name: m for m in meshes}
-    corrs, checked = yield from check_maps(ref, prepared, corrs, inputs, run_config, hubs, stop)
-    return MatchRecord(analyse(ref, prepared, corrs, failures), inputs, config, checked=checked)
+    corrs, checked, note = yield from check_maps(ref, prepared, corrs, inputs, run_config, hubs, stop)
+    return MatchRecord(analyse(ref, prepared, corrs, failures), inputs, config, checked=checked, check_note=note)

@@ -246,6 +246,10 @@ class ConsistencyConfig:
     margin: float = param(0.1, "With consensus: path, a map within the gate is replaced only by a composition whose "
                           "summed distance to the other candidates is below (1 - margin) x the map's own (a few "
                           "compositions of good maps are noisier than the map itself).", (0.0, 1.0))
+    max_disagreeing: float = param(0.3, "When a larger share of the checked maps than this lies beyond the gate, the maps "
+                                   "disagree too much for a consensus (e.g. symmetric shapes, each pair matched to "
+                                   "another symmetric solution): every map is kept, with a warning (TEETH: at most "
+                                   "0.2; the symmetric sample limb buds: 0.36-0.41).", (0.0, 1.0))
 
 
 @dataclass

@@ -88,12 +88,18 @@ class ConsistencyResult:
         The pairs whose map was replaced, in the order of ``maps``.
     intermediates : dict
         ``(source, target) -> [names]`` of the specimens the compositions went through.
+    disagreeing : float
+        The share of the checked maps (those with two or more intermediates) beyond the gate.
+    refused : bool
+        True when that share exceeded ``max_disagreeing``: every map was then kept as given.
     """
 
     maps: dict
     deviation: dict
     replaced: list = field(default_factory=list)
     intermediates: dict = field(default_factory=dict)
+    disagreeing: float = 0.0  # share of the checked maps beyond the gate
+    refused: bool = False  # that share was above max_disagreeing: every map kept
 
 
 def medoid_map(candidates, target_vertices: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -119,7 +125,7 @@ def summed_deviations(candidates, target_vertices: np.ndarray, scale: float = 1.
 
 def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None = None, intermediates: int = 8,
                     gate: float = 0.05, consensus: str = "path", margin: float = 0.1,
-                    progress=None) -> ConsistencyResult:
+                    max_disagreeing: float = 0.3, progress=None) -> ConsistencyResult:
     """Replace the maps of a collection that disagree with their compositions through other specimens.
 
     Parameters
@@ -150,6 +156,12 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
         With ``consensus="path"``, a map within the gate is replaced by a composition whose summed
         deviation from the other candidates is below ``(1 - margin)`` times the map's own. A few
         compositions of good maps are noisier than the map itself, so the map keeps a head start.
+    max_disagreeing : float
+        A consensus assumes most maps are right. When a larger share of the checked maps than this
+        lies beyond the gate, the maps disagree too much for one (for instance shapes with
+        intrinsic symmetries, each pair matched to another of the symmetric solutions), and every
+        map is kept (``refused``). TEETH: at most 0.2 of the maps in any batch; the symmetric
+        sample limb buds: 0.36-0.41, where the replacements raised the variance overlay by 20 %.
     progress : callable(done, total), optional
 
     Returns
@@ -164,6 +176,8 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
         raise ValueError(f"consensus must be 'vertex' or 'path', got {consensus!r}.")
     if not 0.0 <= margin <= 1.0:
         raise ValueError(f"margin must be between 0 and 1, got {margin}.")
+    if not 0.0 <= max_disagreeing <= 1.0:
+        raise ValueError(f"max_disagreeing must be between 0 and 1, got {max_disagreeing}.")
     costs = costs or {}
     # int32 indices: a collection of n specimens holds n (n - 1) maps here (both directions)
     given = {tuple(k): np.asarray(v, np.int32) for k, v in maps.items()}
@@ -202,4 +216,9 @@ def consistent_maps(maps: dict, vertices: dict, scales: dict, costs: dict | None
                 out.replaced.append((s, t))
         if progress is not None:
             progress(i + 1, len(given))
+    checked = [d for d in out.deviation.values() if d == d]
+    out.disagreeing = float(np.mean([d > gate for d in checked])) if checked else 0.0
+    if out.disagreeing > max_disagreeing:
+        out.refused, out.replaced = True, []
+        out.maps = dict(given)
     return out

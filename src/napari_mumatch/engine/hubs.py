@@ -89,9 +89,10 @@ def check_reference_maps(reference, prepared: dict, corrs: dict, inputs: dict, k
     The hubs are the ``k`` specimens whose map from the reference has the lowest distortion; each
     is matched to every other specimen, then :func:`.consistency.consistent_maps` (options in
     ``config.consistency``) checks the reference's maps through them, at the files' resolution.
-    Yields ``(done, total, name)`` after each hub pair and returns ``(corrs, replaced)``: a new
-    dict with the replaced maps as :func:`.checked.checked_correspondence` (the others as given)
-    and the names of the specimens whose map was replaced.
+    Yields ``(done, total, name)`` after each hub pair and returns ``(corrs, replaced, result)``: a
+    new dict with the replaced maps as :func:`.checked.checked_correspondence` (the others as
+    given), the names of the specimens whose map was replaced, and the
+    :class:`.consistency.ConsistencyResult` (``refused`` when the maps disagreed too much).
 
     Parameters
     ----------
@@ -135,11 +136,11 @@ def check_reference_maps(reference, prepared: dict, corrs: dict, inputs: dict, k
     scales = {n: float(np.sqrt(surface_area(verts[n], inputs[n].faces))) for n in everyone}
     cc = config.consistency
     res = consistent_maps(maps, verts, scales, costs, intermediates=cc.intermediates, gate=cc.gate,
-                          consensus=cc.consensus, margin=cc.margin)
+                          consensus=cc.consensus, margin=cc.margin, max_disagreeing=cc.max_disagreeing)
     out, replaced = dict(corrs), []
     for s, t in res.replaced:
         if s == ref:
             out[t] = checked_correspondence(res.maps[(s, t)], reference, prepared[t], verts[ref], verts[t], config,
                                             deviation=res.deviation[(s, t)])
             replaced.append(t)
-    return out, replaced
+    return out, replaced, res

@@ -232,7 +232,7 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     res = consistent_maps(maps, {k: m.vertices for k, m in meshes.items()},
                           {k: float(np.sqrt(surface_area(m.vertices, m.faces))) for k, m in meshes.items()},
                           costs, intermediates=cc.intermediates, gate=cc.gate, consensus=cc.consensus,
-                          margin=cc.margin, progress=progress)
+                          margin=cc.margin, max_disagreeing=cc.max_disagreeing, progress=progress)
     dest.mkdir(parents=True, exist_ok=True)
     (dest / checked.MANIFEST).unlink(missing_ok=True)  # rewritten last, once every CSV is in place
     rows, entries = [], {}
@@ -250,6 +250,6 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     write_csv(dest / "report.csv", rows, CONSISTENCY_COLUMNS)
     manifest_out = {"format": checked.FORMAT, "batch": str(out.resolve()), "intermediates": cc.intermediates,
                     "gate": cc.gate, "consensus": cc.consensus, "margin": cc.margin,
-                    "pairs": entries}
+                    "disagreeing": round(res.disagreeing, 4), "refused": res.refused, "pairs": entries}
     write_text(dest / checked.MANIFEST, json.dumps(manifest_out, indent=1) + "\n")
     return res
