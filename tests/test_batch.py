@@ -464,7 +464,7 @@ def test_hub_batch_matches_the_reference_then_its_best_matched_specimens_to_all(
     m = result.manifest
     ref = {e["target"]: e["distortion"] for e in m["pairs"].values() if e["source"] == "a"}
     best = sorted(ref, key=lambda n: (ref[n], n))[:2]
-    assert set(ref) == set("bcde") and m["pairs_mode"] == ["hubs", f"reference a, hubs {' '.join(best)}"]
+    assert set(ref) == set("bcde") and m["pairs_mode"] == ["hubs", {"reference": "a", "hubs": best}]
     expected = {frozenset(("a", n)) for n in "bcde"} | {frozenset((h, n)) for h in best for n in "bcde" if n != h}
     assert {frozenset((e["source"], e["target"])) for e in m["pairs"].values()} == expected  # 4 + 3 + 2
     assert all(e["status"] == "done" for e in m["pairs"].values()) and (result.done, result.skipped) == (9, 0)

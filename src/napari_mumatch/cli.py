@@ -292,7 +292,7 @@ def cmd_batch(args):
 
                 result = run_hub_batch(args.folder, args.output, args.reference, args.hubs, cfg, client=client,
                                        model=args.dfm, force=args.force, progress=progress, lock=lock)
-                say(args, f"hubs: {result.manifest['pairs_mode'][1].split('hubs ', 1)[1]}")
+                say(args, f"hubs: {' '.join(result.manifest['pairs_mode'][1]['hubs'])}")
             else:
                 result = batch.run_batch(args.folder, args.output, spec, cfg, client=client, model=args.dfm,
                                          force=args.force, progress=progress, lock=lock)

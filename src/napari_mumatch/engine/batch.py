@@ -445,7 +445,7 @@ def plan(folder, out, pairs_spec, config: Config, model: str | None = None, forc
         todo.append(name)
     manifest = {
         "format": MANIFEST_FORMAT, "folder": str(Path(folder).resolve()),
-        "pairs_mode": [mode, (f"reference {arg['reference']}, hubs {' '.join(arg['hubs'])}" if mode == "hubs"
+        "pairs_mode": [mode, ({"reference": arg["reference"], "hubs": list(arg["hubs"])} if mode == "hubs"
                               else str(arg) if arg else None)],
         "config": config.to_dict(), "cache_folder": config.cache.folder, "versions": versions,
         "dfm_model": {"path": str(model), "sha256": model_hash} if model else None,

@@ -32,8 +32,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["compose", "invert_map", "medoid_images", "medoid_map", "summed_deviations", "map_deviation",
+__all__ = ["options_of", "compose", "invert_map", "medoid_images", "medoid_map", "summed_deviations", "map_deviation",
            "ConsistencyResult", "consistent_maps"]
+
+
+def options_of(config) -> dict:
+    """The keyword arguments of :func:`consistent_maps` from ``config.consistency`` (same names)."""
+    import dataclasses
+
+    return dataclasses.asdict(config.consistency)
 
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:

@@ -93,12 +93,11 @@ def matched_distortions(ms: MatchSet, names, config: Config, progress=None) -> t
             d = ms.corrs[t if s == ms.reference.name else s].distortion
         else:
             key_st, key_ts = pair_keys(ms, s, t)
-            found = find_stored(here, s, t, key_st, key_ts)
             if (hit := find_checked(ms.checked, s, t, key_st, key_ts)) is not None:  # replaced by the check
                 d = load_checked(hit, ms.prepared[s], ms.prepared[t], ms.inputs[s].vertices, ms.inputs[t].vertices,
                                  config).distortion
                 counts["reused"] += 1
-            elif found is not None:
+            elif (found := find_stored(here, s, t, key_st, key_ts)) is not None:
                 d = float(load_pair(found[0]).distortion)
                 counts["reused"] += 1
             else:

@@ -53,7 +53,7 @@ def run_hub_batch(folder, out, reference: str, k: int, config=None, client=None,
 
     Two :func:`.batch.run_batch` runs into ``out`` (the second reuses the first's pairs, so an
     interrupted run resumes either phase). Returns the second run's :class:`.batch.BatchResult`;
-    its manifest's ``pairs_mode`` names the hubs.
+    its manifest's ``pairs_mode`` is ``["hubs", {"reference": R, "hubs": [...]}]``.
     """
     from contextlib import nullcontext
 
@@ -110,7 +110,7 @@ def check_reference_maps(reference, prepared: dict, corrs: dict, inputs: dict, k
 
     from .checked import checked_correspondence
     from .config import Config
-    from .consistency import consistent_maps
+    from .consistency import consistent_maps, options_of
     from .errors import CancelledError
     from .match import match
     from .mesh import surface_area
@@ -134,9 +134,7 @@ def check_reference_maps(reference, prepared: dict, corrs: dict, inputs: dict, k
     everyone = [ref] + names
     verts = {n: np.asarray(inputs[n].vertices, float) for n in everyone}
     scales = {n: float(np.sqrt(surface_area(verts[n], inputs[n].faces))) for n in everyone}
-    cc = config.consistency
-    res = consistent_maps(maps, verts, scales, costs, intermediates=cc.intermediates, gate=cc.gate,
-                          consensus=cc.consensus, margin=cc.margin, max_disagreeing=cc.max_disagreeing)
+    res = consistent_maps(maps, verts, scales, costs, **options_of(config))
     out, replaced = dict(corrs), []
     for s, t in res.replaced:
         if s == ref:

@@ -187,6 +187,7 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     atomically. The batch folder is locked while it is read. Returns the
     :class:`.consistency.ConsistencyResult`.
     """
+    import hashlib
     import json
 
     import numpy as np
@@ -194,8 +195,8 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     from . import batch as bt
     from . import checked
     from .atomic import write_text
-    from .consistency import consistent_maps
-    from .correspondence import write_csv as write_corr_csv
+    from .consistency import consistent_maps, options_of
+    from .correspondence import format_csv
     from .folder_lock import OutputLock
     from .mesh import surface_area
     from .mesh_io import read_mesh
@@ -228,28 +229,26 @@ def consistency_of_batch(out, dest=None, config: Config | None = None, force: bo
     targets = [dest / f"{n}.csv" for n in names.values()] + [dest / "report.csv", dest / checked.MANIFEST]
     for path in targets:
         check_writable(path, force)
-    cc = config.consistency
     res = consistent_maps(maps, {k: m.vertices for k, m in meshes.items()},
                           {k: float(np.sqrt(surface_area(m.vertices, m.faces))) for k, m in meshes.items()},
-                          costs, intermediates=cc.intermediates, gate=cc.gate, consensus=cc.consensus,
-                          margin=cc.margin, max_disagreeing=cc.max_disagreeing, progress=progress)
+                          costs, progress=progress, **options_of(config))
     dest.mkdir(parents=True, exist_ok=True)
     (dest / checked.MANIFEST).unlink(missing_ok=True)  # rewritten last, once every CSV is in place
     rows, entries = [], {}
     replaced = set(res.replaced)
     for (s, t), n in names.items():
-        write_corr_csv(dest / f"{n}.csv", res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
+        text = format_csv(res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
+        write_text(dest / f"{n}.csv", text)
         dev = res.deviation[(s, t)]
         rows.append({"source": s, "target": t, "deviation": "" if dev != dev else f"{dev:.4f}",
                      "replaced": int((s, t) in replaced), "intermediates": " ".join(res.intermediates[(s, t)])})
         reflected = (checked.map_reflected(res.maps[(s, t)], meshes[s].vertices, meshes[t].vertices)
                      if (s, t) in replaced else hands[(s, t)])
         entries[n] = {"source": s, "target": t, "key": done[n]["key"], "csv": f"{n}.csv",
-                      "csv_sha256": bt.file_sha256(dest / f"{n}.csv"), "replaced": (s, t) in replaced,
+                      "csv_sha256": hashlib.sha256(text.encode("utf-8")).hexdigest(), "replaced": (s, t) in replaced,
                       "reflected": reflected, "deviation": None if dev != dev else round(dev, 6)}
     write_csv(dest / "report.csv", rows, CONSISTENCY_COLUMNS)
-    manifest_out = {"format": checked.FORMAT, "batch": str(out.resolve()), "intermediates": cc.intermediates,
-                    "gate": cc.gate, "consensus": cc.consensus, "margin": cc.margin,
+    manifest_out = {"format": checked.FORMAT, "batch": str(out.resolve()), **options_of(config),
                     "disagreeing": round(res.disagreeing, 4), "refused": res.refused, "pairs": entries}
     write_text(dest / checked.MANIFEST, json.dumps(manifest_out, indent=1) + "\n")
     return res
