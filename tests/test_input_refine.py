@@ -6,7 +6,7 @@ import pytest
 from napari_mumatch.engine.cache import Cache
 from napari_mumatch.engine.config import Config
 from napari_mumatch.engine.input_refine import input_basis, local_polish, local_zoomout, refine_input_map
-from napari_mumatch.engine.match import match
+from napari_mumatch.engine.match import _extrinsic_after_intrinsic, extrinsic_residual, match
 from napari_mumatch.engine.mesh import Mesh
 from napari_mumatch.engine.prepare import prepare
 
@@ -35,9 +35,27 @@ def isometric_pair():
 def test_input_basis_is_mass_orthonormal_and_skips_unused_vertices():
     v, f = icosphere(3)
     v = np.vstack([v, [[5.0, 5.0, 5.0]]])  # a vertex no face uses
-    evecs, mass = input_basis(v, f, 20)
-    assert evecs.shape == (len(v), 20) and mass[-1] == 0 and not evecs[-1].any()
+    evecs, mass, curvature = input_basis(v, f, 20)
+    assert evecs.shape == (len(v), 20) and mass[-1] == 0 and not evecs[-1].any() and curvature[-1] == 0
     np.testing.assert_allclose(evecs.T @ (mass[:, None] * evecs), np.eye(20), atol=1e-8)
+    # a sphere has constant mean curvature: the feature stays near 0 (its noise is not magnified)
+    assert np.abs(curvature).max() < 0.2
+
+
+def test_mean_curvature_feature_ignores_winding_pose_and_scale_and_marks_bumps():
+    v, f = icosphere(4)
+    blob = _blob(v)
+    _, _, c = input_basis(blob, f, 60)
+    # faces wound the other way, and a mirrored, rotated, scaled copy: the same feature
+    _, _, flipped = input_basis(blob, f[:, ::-1], 60)
+    _, _, moved = input_basis(3.0 * (blob * [-1.0, 1.0, 1.0]) @ _rotation(3).T, f, 60)
+    np.testing.assert_allclose(flipped, c, atol=1e-8)
+    np.testing.assert_allclose(moved, c, atol=1e-6)
+    # unit spread, centred; a convex bump has higher curvature than a saddle-like dent
+    m = input_basis(blob, f, 60)[1]
+    assert abs(np.sum(m * c)) < 1e-9 and abs(np.sum(m * c**2) / m.sum() - 1) < 1e-9
+    r = np.linalg.norm(blob, axis=1)
+    assert np.corrcoef(r, c)[0, 1] > 0.3  # the blob's protrusions (far from the centre) are its convex parts
 
 
 def test_refinement_at_input_resolution_beats_the_lifted_map(cfg, isometric_pair):
@@ -55,8 +73,8 @@ def test_refinement_at_input_resolution_beats_the_lifted_map(cfg, isometric_pair
 
 def test_local_polish_only_moves_points_nearby(isometric_pair):
     src, tgt, truth = isometric_pair
-    e_s, m_s = input_basis(src.vertices, src.faces, 30)
-    e_t, _ = input_basis(tgt.vertices, tgt.faces, 30)
+    e_s, m_s, _ = input_basis(src.vertices, src.faces, 30)
+    e_t, _, _ = input_basis(tgt.vertices, tgt.faces, 30)
     # start from the truth shifted to a neighbouring vertex: the polish must bring most back
     from scipy.spatial import cKDTree
 
@@ -110,9 +128,9 @@ def test_unused_vertices_are_left_out(cfg, isometric_pair):
     assert _error(tgt, refined.input_map[:-1], truth).mean() < 0.6 * _error(tgt, lifted[:-1], truth).mean()
 
 
-def test_coupled_refinement_at_input_resolution_removes_the_quantisation(cfg, isometric_pair):
-    """Maps from the coupled refinement are refined by its own last stage at the files' resolution."""
-    from napari_mumatch.engine.input_refine import coupled_input_map
+def test_extrinsic_refinement_at_input_resolution_removes_the_quantisation(cfg, isometric_pair):
+    """Maps from the coupled refinement are refined by its own last stages at the files' resolution."""
+    from napari_mumatch.engine.input_refine import extrinsic_input_map
 
     src, tgt, truth = isometric_pair
     stray = np.array([[0.0, 0.0, 0.0]])  # a vertex no face uses keeps its lifted image
@@ -120,7 +138,7 @@ def test_coupled_refinement_at_input_resolution_removes_the_quantisation(cfg, is
     cache = Cache(enabled=False)
     ps, pt = prepare(src2, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
     lifted = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
-    out = coupled_input_map(lifted, ps, pt, cfg.match, reflected=False)
+    out = extrinsic_input_map(lifted, ps, pt, cfg.match, reflected=False)
     e0, e1 = _error(tgt, lifted[:-1], truth).mean(), _error(tgt, out[:-1], truth).mean()
     assert out[-1] == lifted[-1]
     assert e1 < 0.6 * e0, (e0, e1)
@@ -138,8 +156,8 @@ def test_local_zoomout_brings_images_back_without_moving_them_far(isometric_pair
     from scipy.spatial import cKDTree
 
     src, tgt, truth = isometric_pair
-    e_s, m_s = input_basis(src.vertices, src.faces, 40)
-    e_t, _ = input_basis(tgt.vertices, tgt.faces, 40)
+    e_s, m_s, _ = input_basis(src.vertices, src.faces, 40)
+    e_t, _, _ = input_basis(tgt.vertices, tgt.faces, 40)
     start, spacing = _shifted_truth(tgt, truth)
     neighbours = cKDTree(tgt.vertices).query(tgt.vertices, k=12)[1]
     out = local_zoomout(start, neighbours, e_t, e_s, m_s, 10, 40, step=10)
@@ -176,7 +194,38 @@ def test_sharpening_improves_the_refined_map(cfg, isometric_pair):
     src, tgt, truth = isometric_pair
     cache = Cache(enabled=False)
     ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
-    off = match(ps, pt, cfg.replace("match", input_sharpen_neighbours=0))
-    on = match(ps, pt, cfg)
+    no_extrinsic = cfg.replace("match", input_refine_extrinsic_residual=0.0)  # the sharpening alone
+    off = match(ps, pt, no_extrinsic.replace("match", input_sharpen_neighbours=0))
+    on = match(ps, pt, no_extrinsic)
     assert on.input_refined["sharpen"] and "sharpen" not in off.input_refined
     assert _error(tgt, on.input_map, truth).mean() < 0.9 * _error(tgt, off.input_map, truth).mean()
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_intrinsic_maps_of_shapes_that_fit_a_similarity_also_get_the_extrinsic_refinement(mirror):
+    """match.input_refine_extrinsic_residual and match.input_refine_curvature, on the deformed,
+    remeshed (and mirrored) copy of test_match with its known map: the intrinsically refined map
+    fits a similarity well, so it is also fitted extrinsically, which brings it nearer the truth,
+    and more so with the curvature term; with the limit at 0, or below the map's residual, it is not."""
+    from .test_match import _pair
+
+    cfg = (Config().replace("resample", n_vertices=600).replace("spectral", n_eigen=60)
+           .replace("descriptors", n_eigen=60, n_hks=16, n_wks=16).replace("match", k_max=50, pmf_samples=0))
+    src, tgt, truth, _ = _pair(mirror=mirror)
+    cache = Cache(enabled=False)
+    ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
+    # the intrinsic starts only, so that the chosen map is refined intrinsically first
+    intrinsic = cfg.replace("match", rigid_starts=False, coupled=False)
+    on = match(ps, pt, intrinsic)
+    flat = match(ps, pt, intrinsic.replace("match", input_refine_curvature=0.0))
+    off = match(ps, pt, intrinsic.replace("match", input_refine_extrinsic_residual=0.0))
+    assert on.reflected is off.reflected is mirror
+    assert on.input_refined["extrinsic"] and on.input_refined["sharpen"] and flat.input_refined["extrinsic"]
+    assert "extrinsic" not in off.input_refined
+    e_on, e_flat, e_off = (_error(tgt, c.input_map, truth).mean() for c in (on, flat, off))
+    assert e_on < 0.95 * e_flat < 0.95 * e_off, (e_on, e_flat, e_off)
+    # the rule compares the map's similarity-fit residual with the limit
+    res = extrinsic_residual(off.input_map, pt.input_vertices, ps.input_vertices, mirror)
+    for limit, expected in ((0.5 * res, False), (2 * res, True), (0.0, False)):
+        mc = intrinsic.replace("match", input_refine_extrinsic_residual=limit).match
+        assert _extrinsic_after_intrinsic(off.input_map, ps, pt, mirror, mc) is expected

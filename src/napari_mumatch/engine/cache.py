@@ -19,7 +19,7 @@ import numpy as np
 
 from .atomic import atomic_path
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 ENV_VAR = "MUMATCH_CACHE_DIR"
 
 

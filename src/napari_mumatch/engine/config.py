@@ -153,6 +153,20 @@ class MatchConfig:
         "(relative to the shapes' RMS radius) gets the intrinsic input refinement instead: the two shapes then differ "
         "by a pose, which the intrinsic refinement handles (FAUST bodies: 0.29-0.31; mean 2.02 -> 1.91), rather than "
         "by a change of shape (TEETH: at most 0.25). 0 = always, a large value = never.", (0.0, None))
+    input_refine_extrinsic_residual: float = param(
+        0.25, "A map not from the coupled refinement whose best similarity fit (at the files' resolution, after "
+        "its intrinsic refinement) leaves an RMS residual at most this (relative to the shapes' RMS radius) also gets "
+        "the extrinsic refinement at the files' resolution (the one coupled maps get): the shapes then differ by their "
+        "shape, not by a pose. TEETH maps: 0.05-0.36, FAUST bodies mostly 0.26-0.74; with it TEETH 6.03 / 3.97 -> "
+        "5.55 / 3.44 before the curvature term (docs/benchmarks.md). 0 = never.",
+        (0.0, None))
+    input_refine_extrinsic_iterations: int = param(
+        4, "Extrinsic refinement at the files' resolution: point-map updates at each of its two stages (16 and 32 "
+        "eigenfunctions spanning the displacement).", (1, 50))
+    input_refine_curvature: float = param(
+        0.04, "Extrinsic refinement at the files' resolution: weight of the smoothed, standardised mean curvature "
+        "in its matching cost, against the coordinates normalised by sqrt(area) (0 = off; TEETH 54 pairs 5.55 / 3.44 -> "
+        "5.28 / 3.31, FAUST unchanged; docs/benchmarks.md).", (0.0, None))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
     input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",

@@ -31,10 +31,13 @@ it in up to three steps:
 Maps that come from the extrinsically coupled refinement get none of these steps by
 default (``match.input_refine_coupled``, see :func:`.match.match`): they moved
 these fits away from the TEETH landmarks, and the distortion could not tell a
-better map from a worse one. :func:`coupled_input_map` runs the last stage of the
-coupled refinement again at the files' resolution instead, unless the map fits no
-similarity transform well (a change of pose, not of shape: ``match.input_refine_pose_residual``),
-when the intrinsic steps are applied.
+better map from a worse one. :func:`extrinsic_input_map` runs the last two stages of
+the coupled refinement again at the files' resolution instead, with the files' smoothed
+mean curvature in its matching cost, unless the map fits no similarity transform well
+(a change of pose, not of shape: ``match.input_refine_pose_residual``), when the
+intrinsic steps are applied. Maps from intrinsic starts whose similarity fit is good
+(``match.input_refine_extrinsic_residual``: shapes that differ in shape, not in pose)
+get the intrinsic steps and then the extrinsic one.
 
 pyFM matches at full resolution and has no notion of a resampled proxy, so there
 is no library routine for this transfer; it is a few lines over
@@ -52,11 +55,12 @@ from .errors import MeshError
 
 
 def input_basis(vertices, faces, k: int):
-    """Eigenbasis of an input mesh on its used vertices: ``(evecs, mass)`` over all vertices.
+    """Eigenbasis of an input mesh on its used vertices: ``(evecs, mass, curvature)`` over all
+    vertices (``curvature``: :func:`smooth_mean_curvature` in that basis).
 
     The ``k`` smallest eigenpairs by shift-invert Lanczos (:func:`.spectral.eigenpairs`).
-    Vertices no face uses get zero rows and zero mass (they keep their lifted image).
-    Raises :class:`~.errors.MeshError` when the problem cannot be solved.
+    Vertices no face uses get zero rows, zero mass and zero curvature (they keep their
+    lifted image). Raises :class:`~.errors.MeshError` when the problem cannot be solved.
 
     A cheaper basis, the resampled eigenvectors interpolated onto these vertices and
     improved by 1-3 steps of inverse iteration with a Rayleigh-Ritz projection (5x
@@ -82,7 +86,44 @@ def input_basis(vertices, faces, k: int):
     evecs[used] = ev
     m = np.zeros(len(vertices))
     m[used] = mass
-    return evecs, m
+    curvature = np.zeros(len(vertices))
+    curvature[used] = smooth_mean_curvature(vertices[used], remap[faces], L, mass, ev)
+    return evecs, m, curvature
+
+
+CURVATURE_FLOOR = 1.0  # least spread of H sqrt(area) divided out (teeth: 3-7; a sphere: ~0)
+
+
+def smooth_mean_curvature(vertices, faces, L, mass, evecs):
+    """Signed mean curvature, smoothed in a spectral basis, centred and scaled to unit spread.
+
+    The mean-curvature normal is ``L x / (2 m)`` (``L`` the positive semi-definite cotangent
+    Laplacian, ``m`` the lumped areas); its component along the vertex normal is projected
+    onto ``evecs`` (mass inner product), which removes the per-vertex noise of the discrete
+    operator. The sign is fixed so that the area-weighted mean is positive (a dome or a
+    closed blob then has positive curvature whichever way its faces are wound). It is made
+    dimensionless (times sqrt(area)), centred, and divided by its area-weighted standard
+    deviation, but by no less than ``CURVATURE_FLOOR``: a shape of nearly constant curvature
+    (a sphere) keeps a nearly constant feature instead of amplified noise.
+
+    It is the feature of the extrinsic refinement at the files' resolution
+    (``match.input_refine_curvature``): crests and grooves of two specimens are matched to
+    each other rather than to the nearest point of a surface that does not quite fit.
+    libigl's ``principal_curvature`` fits quadrics per vertex (slower, and noisier on
+    irregular meshes), hence these few lines.
+    """
+    import igl
+
+    v = np.asarray(vertices, dtype=np.float64)
+    normals = np.nan_to_num(igl.per_vertex_normals(v, np.asarray(faces, dtype=np.int64)))
+    h = np.einsum("ij,ij->i", (L @ v) / (2.0 * mass[:, None]), normals)
+    area = float(mass.sum())
+    h = (evecs @ (evecs.T @ (mass * h))) * np.sqrt(area)
+    mean = float(np.sum(mass * h)) / area
+    h, mean = (h, mean) if mean >= 0 else (-h, -mean)
+    spread = float(np.sqrt(np.sum(mass * (h - mean) ** 2) / area))
+    out = (h - mean) / max(spread, CURVATURE_FLOOR)
+    return out if np.isfinite(out).all() else np.zeros(len(v))
 
 
 def to_resampled(input_map, source_provenance, target_provenance):
@@ -258,22 +299,30 @@ def _used_current(input_map, source, target):
     return used1, used2, v1, current
 
 
-def coupled_input_map(input_map, source, target, mc, reflected: bool, iterations: int = 2):
-    """The last stage of the coupled refinement (:func:`.nonrigid.coupled_refine`) run again at
-    the files' resolution, for maps that come from it (``match.input_refine_coupled: coupled``).
+def extrinsic_input_map(input_map, source, target, mc, reflected: bool):
+    """The last two stages of the coupled refinement (:func:`.nonrigid.coupled_refine`: 16 and
+    32 eigenfunctions spanning the displacement) run again at the files' resolution.
 
-    It removes the quantisation to the resampled vertices but keeps the map an extrinsic fit,
-    where an intrinsic refinement would pull it towards the intrinsic optimum (on teeth of
-    different families, the wrong map). Same parameters as the coupled refinement of the match;
-    vertices no face uses keep their lifted images.
+    For maps that come from it (``match.input_refine_coupled: coupled``) it removes the
+    quantisation to the resampled vertices but keeps the map an extrinsic fit, where an
+    intrinsic refinement would pull it towards the intrinsic optimum (on teeth of different
+    families, the wrong map). Maps from intrinsic starts get it after their intrinsic
+    refinement when their best similarity fit is good (``match.input_refine_extrinsic_residual``).
+    ``match.input_refine_extrinsic_iterations`` point-map updates per stage; the matching cost
+    also compares the files' smoothed mean curvature (``match.input_refine_curvature``), so that
+    crests and grooves meet. Vertices no face uses keep their lifted images.
     """
     from .nonrigid import DEFORM_SIZES, coupled_refine
 
     used1, used2, v1, current = _used_current(input_map, source, target)
     e1, e2 = target.input_evecs[used1], source.input_evecs[used2]
+    features = None
+    if target.input_curvature is not None and source.input_curvature is not None:
+        features = (target.input_curvature[used1], source.input_curvature[used2])
     q = coupled_refine(current, v1, np.asarray(source.input_vertices)[used2], e1, e2, target.input_mass[used1],
-                       source.input_mass[used2], reflected, deform_sizes=DEFORM_SIZES[-1:], iterations=iterations,
-                       spectral_weight=mc.coupled_spectral_weight, k=min(mc.k, e1.shape[1]))
+                       source.input_mass[used2], reflected, deform_sizes=DEFORM_SIZES[-2:],
+                       iterations=mc.input_refine_extrinsic_iterations, spectral_weight=mc.coupled_spectral_weight,
+                       k=min(mc.k, e1.shape[1]), features=features, feature_weight=mc.input_refine_curvature)
     out = np.array(input_map, dtype=np.int64)
     out[used2] = used1[q]
     return out

@@ -30,7 +30,7 @@ from . import refine as rf
 from .config import Config
 from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
-from .input_refine import coupled_input_map, refine_input_map
+from .input_refine import extrinsic_input_map, refine_input_map
 from .mesh import boundary_edges
 from .nonrigid import coupled_refine
 from .prepare import PreparedMesh
@@ -394,6 +394,18 @@ def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> s
     return mc.input_refine_coupled
 
 
+def _extrinsic_after_intrinsic(input_map, source, target, reflected: bool, mc) -> bool:
+    """Whether a map refined intrinsically at the files' resolution also gets the extrinsic
+    refinement there: when its best similarity fit is good (``match.input_refine_extrinsic_residual``),
+    the two shapes differ by their shape rather than by a pose, and fitting the surfaces to each
+    other moves the map closer to homologous points (TEETH, docs/benchmarks.md); between posed
+    bodies (FAUST: mostly above 0.26) it would undo the intrinsic map.
+    """
+    limit = mc.input_refine_extrinsic_residual
+    return limit > 0 and extrinsic_residual(input_map, target.input_vertices, source.input_vertices,
+                                            reflected) <= limit
+
+
 def _pmf_halves(s1: _Shape, s2: _Shape, C):
     """The functions splitting the filter's assignment in halves: the source's first
     non-constant eigenfunction and its pull-back to the target through the map ``C``."""
@@ -455,11 +467,14 @@ def _match(source, target, config, descriptors, warn):
     if mode != "never":
         t0 = time.perf_counter()
         if mode == "coupled":
-            input_map, refined = coupled_input_map(input_map, source, target, mc, reflected), {"coupled": True}
+            input_map, refined = extrinsic_input_map(input_map, source, target, mc, reflected), {"coupled": True}
         else:
             input_map, refined = refine_input_map(input_map, source, target, mc,
                                                   lambda q: _distortion(q, target, source, mc),
                                                   threads=match_threads(mc), gate=mode == "gated")
+            if _extrinsic_after_intrinsic(input_map, source, target, reflected, mc):
+                input_map, refined = extrinsic_input_map(input_map, source, target, mc, reflected), {**refined,
+                                                                                                    "extrinsic": True}
         timings["input_refine"] = time.perf_counter() - t0
     timings["wall"] = time.perf_counter() - wall
     return Correspondence(

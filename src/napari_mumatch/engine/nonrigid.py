@@ -35,7 +35,7 @@ def _similarity(x, y, reflect: bool):
 
 def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, reflect: bool = False,
                    deform_sizes=DEFORM_SIZES, iterations: int = 2, spectral_weight: float = 0.01,
-                   k: int | None = None, n_candidates: int = 16):
+                   k: int | None = None, n_candidates: int = 16, features=None, feature_weight: float = 0.0):
     """Refine ``p2p_21`` (shape 2 -> shape 1) by spectral-basis non-rigid ICP.
 
     Parameters
@@ -59,6 +59,12 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
     n_candidates : int
         Nearest vertices in space among which the joint cost picks (the coordinates
         dominate the cost, so an exact joint search is not needed).
+    features : ((N1,), (N2,)) pair of arrays, optional
+        A standardised scalar of each shape (e.g. the smoothed mean curvature of
+        :func:`.input_refine.smooth_mean_curvature`) whose squared difference, times
+        ``feature_weight ** 2``, is added to the joint cost: crests go to crests.
+    feature_weight : float
+        Weight of ``features`` against the coordinates (normalised by sqrt(area)); 0 = off.
 
     Returns
     -------
@@ -75,6 +81,9 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
     ph2_32 = ph2.astype(np.float32)  # see the joint cost below
     tree = cKDTree(x1)
     n_candidates = min(n_candidates, len(x1))
+    use_features = features is not None and feature_weight > 0
+    if use_features:
+        f1, f2 = (np.asarray(f, dtype=np.float64) for f in features)
     for size in deform_sizes:
         b = basis[:, :size]
         for _ in range(iterations):
@@ -90,5 +99,7 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
                 e1 = emb1.astype(np.float32)
                 dot = np.einsum("ick,ik->ic", e1[cand], ph2_32)
                 cost += spectral_weight**2 * (np.einsum("ik,ik->i", e1, e1)[cand] - 2 * dot)
+            if use_features:
+                cost += feature_weight**2 * (f1[cand] - f2[:, None]) ** 2
             p2p = cand[np.arange(len(cand)), np.argmin(cost, axis=1)]
     return p2p

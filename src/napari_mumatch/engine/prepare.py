@@ -56,6 +56,10 @@ class PreparedMesh:
         HKS then WKS signature functions.
     provenance : Provenance
         Links every vertex of the input file to the resampled mesh and back.
+    input_vertices, input_evecs, input_mass, input_curvature : arrays or None
+        The input file's vertices, its own eigenbasis and lumped areas, and its smoothed,
+        standardised mean curvature (:func:`.input_refine.smooth_mean_curvature`); None for
+        files above ``spectral.input_max_vertices``.
     """
 
     name: str
@@ -72,6 +76,7 @@ class PreparedMesh:
     input_vertices: np.ndarray | None = None
     input_evecs: np.ndarray | None = None
     input_mass: np.ndarray | None = None
+    input_curvature: np.ndarray | None = None
     report: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     from_cache: bool = False
@@ -98,7 +103,7 @@ class PreparedMesh:
         }
         if self.geodesics is not None:
             arrays["geodesics"] = self.geodesics
-        for key in ("input_vertices", "input_evecs", "input_mass"):
+        for key in ("input_vertices", "input_evecs", "input_mass", "input_curvature"):
             if getattr(self, key) is not None:
                 arrays[key] = getattr(self, key)
         arrays.update({f"prov_{k}": v for k, v in self.provenance.to_arrays().items()})
@@ -112,6 +117,7 @@ class PreparedMesh:
             evecs=a["evecs"], geodesics=a.get("geodesics"), mean_geodesic=float(a["mean_geodesic"]),
             descriptors=a["descriptors"], provenance=prov, n_input_vertices=int(a["n_input_vertices"]),
             input_vertices=a.get("input_vertices"), input_evecs=a.get("input_evecs"), input_mass=a.get("input_mass"),
+            input_curvature=a.get("input_curvature"),
             report=json.loads(str(a["report"])), timings=json.loads(str(a["timings"])), from_cache=from_cache,
         )
 
@@ -206,17 +212,17 @@ def _compute(mesh: Mesh, config: Config, progress=None, input_basis_first: bool 
 
     def basis():
         stage("input basis")
-        evecs_in = mass_in = None
+        evecs_in = mass_in = curv_in = None
         if 0 < mesh.n_vertices <= sc.input_max_vertices:
             try:
-                evecs_in, mass_in = input_basis(mesh.vertices, mesh.faces, min(sc.n_eigen, mesh.n_vertices - 2))
+                evecs_in, mass_in, curv_in = input_basis(mesh.vertices, mesh.faces, min(sc.n_eigen, mesh.n_vertices - 2))
             except (MeshError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # lifted map kept as is
                 _log.info("%s: no input-resolution eigenbasis (%s)", mesh.name, exc)
         done("input basis")
-        return evecs_in, mass_in
+        return evecs_in, mass_in, curv_in
 
     if input_basis_first:
-        in_evecs, in_mass = basis()
+        in_evecs, in_mass, in_curv = basis()
     stage("resample")
     clean = {"auto": None, "always": True, "never": False}[rc.clean]
     res, prov, rep = resample(mesh, rc.n_vertices, clean=clean, seed=rc.seed, method=rc.method)
@@ -254,14 +260,14 @@ def _compute(mesh: Mesh, config: Config, progress=None, input_basis_first: bool 
     done("descriptors")
 
     if not input_basis_first:
-        in_evecs, in_mass = basis()
+        in_evecs, in_mass, in_curv = basis()
     report = dict(rep)
     report.update(laplacian=used, n_eigen=int(k), geodesics=gc.method, dense_geodesics=G is not None,
                   input_basis=in_evecs is not None)
     return PreparedMesh(
         name=mesh.name, vertices=v, faces=f, mass=mass, evals=evals, evecs=evecs, geodesics=G,
         mean_geodesic=float(mu), descriptors=desc, provenance=prov, n_input_vertices=mesh.n_vertices,
-        input_vertices=mesh.vertices, input_evecs=in_evecs, input_mass=in_mass,
+        input_vertices=mesh.vertices, input_evecs=in_evecs, input_mass=in_mass, input_curvature=in_curv,
         report=report, timings=timings,
     )
 
