@@ -44,11 +44,16 @@ class Correspondence:
         geodesic distance; 0 for an isometry.
     bijective : bool
         True when ``p2p`` is a permutation (after the product manifold filter).
+    reflection_scores : dict
+        The distortion of every candidate map by name, and the two hands' non-rigid fit
+        residuals (``"fit-direct"``, ``"fit-mirror"``) when they took part in the decision
+        (:mod:`.handedness`).
     input_refined : dict
         Which steps of the refinement at the files' resolution were kept
         (``{"zoomout": bool, "polish": bool, "sharpen": bool}``, plus ``"gate": [before, after]`` distortions
-        when it was gated; ``{"coupled": True}`` for a coupled map refined by its own last
-        stage; empty when it did not run).
+        when it was gated, and ``"extrinsic": True`` when the extrinsic stages followed;
+        ``{"coupled": True}`` for a coupled map refined by its own last stages; empty when it
+        did not run).
     """
 
     source_name: str

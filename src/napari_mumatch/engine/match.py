@@ -8,7 +8,8 @@ screening size, the best two of each hand on to k_max, and its handedness is mea
 the map; the best map of each hand and the rigid start of each hand are then refined by the
 coupled (extrinsic) refinement of :mod:`.nonrigid`. The lowest geodesic
 distortion (eq. 19) wins within each hand, :func:`_choose_hand` picks the hand from extrinsic
-fits, the product manifold filter (section 3.2.3, off by default) optionally makes the map
+fits (and :func:`.handedness.hand_by_fit` from non-rigid fits, where the shapes fit a
+similarity), the product manifold filter (section 3.2.3, off by default) optionally makes the map
 bijective, and it is lifted to the vertices of the input files. Independent steps run on
 two threads (:func:`match_threads`); the result does not depend on it.
 
@@ -30,6 +31,7 @@ from . import refine as rf
 from .config import Config
 from .correspondence import Correspondence, input_resolution_map
 from .errors import MumatchError
+from .handedness import hand_by_fit
 from .input_refine import extrinsic_input_map, refine_input_map
 from .mesh import boundary_edges
 from .nonrigid import coupled_refine
@@ -440,6 +442,13 @@ def _match(source, target, config, descriptors, warn):
     best = {c[1]: c for c in _best_per_hand(cands)}
     scores = {c[0]: float(c[4]) for c in cands}
     chosen = _choose_hand(best, residuals, source, target, mc, cands)
+    if mc.reflection_fit and len(best) == 2:
+        t0 = time.perf_counter()
+        hand, fit_scores = hand_by_fit(best, target, source, mc, lambda q, r: extrinsic_residual(
+            q, target.vertices, source.vertices, r), match_threads(mc))
+        chosen = chosen if hand is None else best[hand]
+        scores.update(fit_scores)
+        _add_time(timings, "hand", t0)
     chosen_name, reflected, C, p2p, dist = chosen
     bijective = False
     if mc.pmf:
