@@ -201,13 +201,17 @@ class MatchConfig:
     reflection_fit: bool = param(
         True, "auto: where the shapes fit a similarity (reflection_fit_residual), the hand is then decided by which "
         "hand's map, refined by the coupled refinement's last two stages, leaves the smaller residual after a smooth "
-        "deformation (engine/handedness.py; TEETH, all 666 pairs: 10.2 -> 7.2, FAUST unchanged).")
+        "deformation (engine/handedness.py; TEETH, all 666 pairs: 10.2 -> 7.4, FAUST unchanged).")
     reflection_fit_residual: float = param(
         0.28, "reflection_fit decides only when the better hand's similarity-fit RMS residual (relative to the "
         "shapes' RMS radius) is at most this: between posed bodies the extrinsic rule stays.", (0.0, None))
     reflection_fit_distortion: float = param(
         1.2, "reflection_fit leaves the decision to the extrinsic rule when the hand it prefers has an intrinsic "
         "distortion more than this factor above the other hand's.", (1.0, None))
+    reflection_fit_margin: float = param(
+        0.99, "reflection_fit decides only when one hand's fit residual is below this times the other's; closer "
+        "fits (near-symmetric shapes) are left to the extrinsic rule (TEETH, 666 pairs: 7.2 at 1, 7.4 at 0.99).",
+        (0.0, 1.0))
     threads: int = param(0, "Threads for the independent steps of one pair (the two hands, the starts); 0 = two "
                          "when the machine has them, unless OMP_NUM_THREADS=1 (batch workers). Results do not "
                          "depend on it.", (0, 64))

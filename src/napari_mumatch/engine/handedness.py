@@ -14,9 +14,11 @@ It decides only where the shapes fit a similarity (RMS residual of the better ha
 ``match.reflection_fit_residual``): between posed bodies (FAUST) a mirror map of a
 near-symmetric body can fit a deformation as well as the right one, and the extrinsic rule
 stays. It also leaves the decision to that rule when the two maps' intrinsic distortions
-disagree with it by more than ``match.reflection_fit_distortion``. Chosen on both hands'
-maps of all 666 TEETH and 45 FAUST pairs (docs/benchmarks.md): TEETH 10.2 -> 7.2 (23 costly
-wrong hands instead of 77), FAUST unchanged, 0 flipped.
+disagree with it by more than ``match.reflection_fit_distortion``, and when the two residuals
+are within ``match.reflection_fit_margin`` of each other (a near-symmetric shape fits both
+hands alike). Chosen on both hands' maps of all 666 TEETH and 45 FAUST pairs
+(docs/benchmarks.md): TEETH 10.2 -> 7.4 (26 costly wrong hands instead of 77), FAUST
+unchanged, 0 flipped.
 """
 
 from __future__ import annotations
@@ -67,9 +69,9 @@ def hand_by_fit(best: dict, target, source, mc, residual, threads: int = 1):
            for h, (p2p, _) in refined.items()}
     scores = {"fit-direct": fit[False], "fit-mirror": fit[True]}
     distortion = best[True][4] / max(best[False][4], 1e-12)
-    limit = mc.reflection_fit_distortion
-    if fit[True] < fit[False] and distortion < limit:
+    limit, margin = mc.reflection_fit_distortion, mc.reflection_fit_margin
+    if fit[True] < margin * fit[False] and distortion < limit:
         return True, scores
-    if fit[True] >= fit[False] and distortion > 1 / limit:
+    if fit[False] < margin * fit[True] and distortion > 1 / limit:
         return False, scores
     return None, scores
