@@ -46,12 +46,15 @@ def fit_residual(p2p_21, vertices1, vertices2, evecs2, mass1, mass2, reflect: bo
 
 
 def hand_by_fit(best: dict, target, source, mc, residual, threads: int = 1):
-    """``True`` (mirror) or ``False`` (direct) when the fits decide, else ``None``.
+    """The hand the non-rigid fits decide: ``(decision, scores)``.
 
+    ``decision`` is ``True`` (mirror) or ``False`` (direct) when the fits decide, else ``None``
+    (the extrinsic rule's choice stands); ``scores`` holds each hand's fit residual
+    (``"fit-direct"``, ``"fit-mirror"``), empty when the shapes do not fit a similarity.
     ``best`` maps each hand to its best candidate ``(name, reflected, C, p2p, distortion)``
     on the prepared meshes ``target`` (shape 1) and ``source`` (shape 2); ``residual(p2p,
-    reflected)`` is the similarity-fit residual of :func:`.match.extrinsic_residual`.
-    Returns ``(decision, scores)``: ``scores`` holds each hand's fit residual.
+    reflected)`` is the similarity-fit residual of :func:`.match.extrinsic_residual`. The two
+    refinements run on ``threads`` threads; the result does not depend on it.
     """
     from .threads import parallel_map
 
