@@ -6,7 +6,7 @@ import pytest
 from napari_mumatch.engine.cache import Cache
 from napari_mumatch.engine.config import Config
 from napari_mumatch.engine.input_refine import input_basis, local_polish, local_zoomout, refine_input_map
-from napari_mumatch.engine.match import _extrinsic_after_intrinsic, extrinsic_residual, match
+from napari_mumatch.engine.match import _extrinsic_instead, extrinsic_residual, match
 from napari_mumatch.engine.mesh import Mesh
 from napari_mumatch.engine.prepare import prepare
 
@@ -63,7 +63,7 @@ def test_refinement_at_input_resolution_beats_the_lifted_map(cfg, isometric_pair
     cache = Cache(enabled=False)
     ps, pt = prepare(src, cfg, cache=cache), prepare(tgt, cfg, cache=cache)
     lifted = match(ps, pt, cfg.replace("match", input_refine=False))
-    refined = match(ps, pt, cfg)
+    refined = match(ps, pt, cfg.replace("match", input_refine_extrinsic_residual=0.0))  # the intrinsic steps
     e0, e1 = _error(tgt, lifted.input_map, truth).mean(), _error(tgt, refined.input_map, truth).mean()
     assert lifted.input_refined == {} and refined.input_refined["sharpen"]
     # the lifted map is quantised to 400 resampled vertices; the refined one is not
@@ -121,7 +121,7 @@ def test_unused_vertices_are_left_out(cfg, isometric_pair):
     cache = Cache(enabled=False)
     ps, pt = prepare(src2, cfg, cache=cache), prepare(tgt2, cfg, cache=cache)
     lifted = match(ps, pt, cfg.replace("match", input_refine=False)).input_map
-    refined = match(ps, pt, cfg)
+    refined = match(ps, pt, cfg.replace("match", input_refine_extrinsic_residual=0.0))  # the intrinsic steps
     assert refined.input_refined["sharpen"]
     assert refined.input_map[-1] == lifted[-1]
     assert not np.any(refined.input_map[:-1] == tgt.n_vertices)
@@ -202,11 +202,12 @@ def test_sharpening_improves_the_refined_map(cfg, isometric_pair):
 
 
 @pytest.mark.parametrize("mirror", [False, True])
-def test_intrinsic_maps_of_shapes_that_fit_a_similarity_also_get_the_extrinsic_refinement(mirror):
+def test_intrinsic_maps_of_shapes_that_fit_a_similarity_get_the_extrinsic_refinement_instead(mirror):
     """match.input_refine_extrinsic_residual and match.input_refine_curvature, on the deformed,
-    remeshed (and mirrored) copy of test_match with its known map: the intrinsically refined map
-    fits a similarity well, so it is also fitted extrinsically, which brings it nearer the truth,
-    and more so with the curvature term; with the limit at 0, or below the map's residual, it is not."""
+    remeshed (and mirrored) copy of test_match with its known map: the lifted map fits a
+    similarity well, so it is fitted extrinsically instead of intrinsically, which brings it
+    nearer the truth when the curvature term is on; with the limit at 0, or below the map's
+    residual, it is refined intrinsically."""
     from .test_match import _pair
 
     cfg = (Config().replace("resample", n_vertices=600).replace("spectral", n_eigen=60)
@@ -220,12 +221,12 @@ def test_intrinsic_maps_of_shapes_that_fit_a_similarity_also_get_the_extrinsic_r
     flat = match(ps, pt, intrinsic.replace("match", input_refine_curvature=0.0))
     off = match(ps, pt, intrinsic.replace("match", input_refine_extrinsic_residual=0.0))
     assert on.reflected is off.reflected is mirror
-    assert on.input_refined["extrinsic"] and on.input_refined["sharpen"] and flat.input_refined["extrinsic"]
-    assert "extrinsic" not in off.input_refined
+    assert on.input_refined == flat.input_refined == {"extrinsic": True}
+    assert "extrinsic" not in off.input_refined and off.input_refined["sharpen"]
     e_on, e_flat, e_off = (_error(tgt, c.input_map, truth).mean() for c in (on, flat, off))
-    assert e_on < 0.95 * e_flat < 0.95 * e_off, (e_on, e_flat, e_off)
+    assert e_on < 0.95 * min(e_flat, e_off), (e_on, e_flat, e_off)
     # the rule compares the map's similarity-fit residual with the limit
     res = extrinsic_residual(off.input_map, pt.input_vertices, ps.input_vertices, mirror)
     for limit, expected in ((0.5 * res, False), (2 * res, True), (0.0, False)):
         mc = intrinsic.replace("match", input_refine_extrinsic_residual=limit).match
-        assert _extrinsic_after_intrinsic(off.input_map, ps, pt, mirror, mc) is expected
+        assert _extrinsic_instead(off.input_map, ps, pt, mirror, mc) is expected

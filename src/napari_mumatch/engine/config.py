@@ -154,9 +154,9 @@ class MatchConfig:
         "by a pose, which the intrinsic refinement handles (FAUST bodies: 0.29-0.31; mean 2.02 -> 1.91), rather than "
         "by a change of shape (TEETH: at most 0.25). 0 = always, a large value = never.", (0.0, None))
     input_refine_extrinsic_residual: float = param(
-        0.25, "A map not from the coupled refinement whose best similarity fit (at the files' resolution, after "
-        "its intrinsic refinement) leaves an RMS residual at most this (relative to the shapes' RMS radius) also gets "
-        "the extrinsic refinement at the files' resolution (the one coupled maps get): the shapes then differ by their "
+        0.25, "A map not from the coupled refinement whose best similarity fit (lifted to the files' resolution) "
+        "leaves an RMS residual at most this (relative to the shapes' RMS radius) gets the extrinsic refinement at the "
+        "files' resolution (the one coupled maps get) instead of the intrinsic one: the shapes then differ by their "
         "shape, not by a pose. TEETH maps: 0.05-0.36, FAUST bodies mostly 0.26-0.74; with it TEETH 6.03 / 3.97 -> "
         "5.55 / 3.44 before the curvature term (docs/benchmarks.md). 0 = never.",
         (0.0, None))

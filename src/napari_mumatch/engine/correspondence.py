@@ -51,9 +51,9 @@ class Correspondence:
     input_refined : dict
         Which steps of the refinement at the files' resolution were kept
         (``{"zoomout": bool, "polish": bool, "sharpen": bool}``, plus ``"gate": [before, after]`` distortions
-        when it was gated, and ``"extrinsic": True`` when the extrinsic stages followed;
-        ``{"coupled": True}`` for a coupled map refined by its own last stages; empty when it
-        did not run).
+        when it was gated; ``{"coupled": True}`` for a coupled map refined by its own last
+        stages, ``{"extrinsic": True}`` for an intrinsic map refined by them instead; empty when
+        it did not run).
     """
 
     source_name: str

@@ -37,7 +37,7 @@ mean curvature in its matching cost, unless the map fits no similarity transform
 (a change of pose, not of shape: ``match.input_refine_pose_residual``), when the
 intrinsic steps are applied. Maps from intrinsic starts whose similarity fit is good
 (``match.input_refine_extrinsic_residual``: shapes that differ in shape, not in pose)
-get the intrinsic steps and then the extrinsic one.
+get the extrinsic step instead of the intrinsic ones.
 
 pyFM matches at full resolution and has no notion of a resampled proxy, so there
 is no library routine for this transfer; it is a few lines over
@@ -306,7 +306,7 @@ def extrinsic_input_map(input_map, source, target, mc, reflected: bool):
     For maps that come from it (``match.input_refine_coupled: coupled``) it removes the
     quantisation to the resampled vertices but keeps the map an extrinsic fit, where an
     intrinsic refinement would pull it towards the intrinsic optimum (on teeth of different
-    families, the wrong map). Maps from intrinsic starts get it after their intrinsic
+    families, the wrong map). Maps from intrinsic starts get it instead of the intrinsic
     refinement when their best similarity fit is good (``match.input_refine_extrinsic_residual``).
     ``match.input_refine_extrinsic_iterations`` point-map updates per stage; the matching cost
     also compares the files' smoothed mean curvature (``match.input_refine_curvature``), so that

@@ -396,12 +396,14 @@ def _input_refine_mode(name: str, p2p, source, target, reflected: bool, mc) -> s
     return mc.input_refine_coupled
 
 
-def _extrinsic_after_intrinsic(input_map, source, target, reflected: bool, mc) -> bool:
-    """Whether a map refined intrinsically at the files' resolution also gets the extrinsic
-    refinement there: when its best similarity fit is good (``match.input_refine_extrinsic_residual``),
-    the two shapes differ by their shape rather than by a pose, and fitting the surfaces to each
-    other moves the map closer to homologous points (TEETH, docs/benchmarks.md); between posed
-    bodies (FAUST: mostly above 0.26) it would undo the intrinsic map.
+def _extrinsic_instead(input_map, source, target, reflected: bool, mc) -> bool:
+    """Whether a map from an intrinsic start gets the extrinsic refinement at the files'
+    resolution instead of the intrinsic one: when the lifted map's best similarity fit is good
+    (``match.input_refine_extrinsic_residual``), the two shapes differ by their shape rather
+    than by a pose, and fitting the surfaces to each other moves the map closer to homologous
+    points (TEETH, docs/benchmarks.md); between posed bodies (FAUST: mostly above 0.26) it
+    would undo the intrinsic map. The intrinsic steps are then skipped: run before the
+    extrinsic ones they changed little (TEETH 4.49 either way) and cost 0.2-0.3 s.
     """
     limit = mc.input_refine_extrinsic_residual
     return limit > 0 and extrinsic_residual(input_map, target.input_vertices, source.input_vertices,
@@ -477,13 +479,12 @@ def _match(source, target, config, descriptors, warn):
         t0 = time.perf_counter()
         if mode == "coupled":
             input_map, refined = extrinsic_input_map(input_map, source, target, mc, reflected), {"coupled": True}
+        elif _extrinsic_instead(input_map, source, target, reflected, mc):
+            input_map, refined = extrinsic_input_map(input_map, source, target, mc, reflected), {"extrinsic": True}
         else:
             input_map, refined = refine_input_map(input_map, source, target, mc,
                                                   lambda q: _distortion(q, target, source, mc),
                                                   threads=match_threads(mc), gate=mode == "gated")
-            if _extrinsic_after_intrinsic(input_map, source, target, reflected, mc):
-                input_map, refined = extrinsic_input_map(input_map, source, target, mc, reflected), {**refined,
-                                                                                                    "extrinsic": True}
         timings["input_refine"] = time.perf_counter() - t0
     timings["wall"] = time.perf_counter() - wall
     return Correspondence(
