@@ -157,16 +157,16 @@ class MatchConfig:
         0.25, "A map not from the coupled refinement whose best similarity fit (lifted to the files' resolution) "
         "leaves an RMS residual at most this (relative to the shapes' RMS radius) gets the extrinsic refinement at the "
         "files' resolution (the one coupled maps get) instead of the intrinsic one: the shapes then differ by their "
-        "shape, not by a pose. TEETH maps: 0.05-0.36, FAUST bodies mostly 0.26-0.74; with it TEETH 6.03 / 3.97 -> "
-        "5.55 / 3.44 before the curvature term (docs/benchmarks.md). 0 = never.",
+        "shape, not by a pose. TEETH maps: 0.05-0.36, FAUST bodies mostly 0.26-0.74 (docs/benchmarks.md, tenth "
+        "session). 0 = never.",
         (0.0, None))
     input_refine_extrinsic_iterations: int = param(
         4, "Extrinsic refinement at the files' resolution: point-map updates at each of its two stages (16 and 32 "
         "eigenfunctions spanning the displacement).", (1, 50))
     input_refine_curvature: float = param(
         0.04, "Extrinsic refinement at the files' resolution: weight of the smoothed, standardised mean curvature "
-        "in its matching cost, against the coordinates normalised by sqrt(area) (0 = off; TEETH 54 pairs 5.55 / 3.44 -> "
-        "5.28 / 3.31, FAUST unchanged; docs/benchmarks.md).", (0.0, None))
+        "in its matching cost, against the coordinates normalised by sqrt(area) (0 = off; offline on TEETH 54 pairs "
+        "5.55 / 3.44 -> 5.28 / 3.31, FAUST unchanged; docs/benchmarks.md).", (0.0, None))
     input_zoomout: bool = param(True, "Input refinement: ZoomOut again from k to k_max at the files' resolution, "
                                 "kept when it does not raise the distortion.")
     input_zoomout_step: int = param(5, "Input refinement: ZoomOut increment of the basis size per iteration.",
@@ -201,7 +201,8 @@ class MatchConfig:
     reflection_fit: bool = param(
         True, "auto: where the shapes fit a similarity (reflection_fit_residual), the hand is then decided by which "
         "hand's map, refined by the coupled refinement's last two stages, leaves the smaller residual after a smooth "
-        "deformation (engine/handedness.py; TEETH, all 666 pairs: 10.2 -> 7.4, FAUST unchanged).")
+        "deformation (engine/handedness.py; offline on both hands' maps of all 666 TEETH pairs: 10.2 -> 7.4, FAUST "
+        "unchanged).")
     reflection_fit_residual: float = param(
         0.28, "reflection_fit decides only when the better hand's similarity-fit RMS residual (relative to the "
         "shapes' RMS radius) is at most this: between posed bodies the extrinsic rule stays.", (0.0, None))

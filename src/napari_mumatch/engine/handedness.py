@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .nonrigid import DEFORM_SIZES, _similarity, coupled_refine
+from .nonrigid import DEFORM_SIZES, _centred, coupled_refine, smooth_fit
 
 FIT_EIGENFUNCTIONS = 16  # displacement basis of the residual (32 separated the hands less well)
 
@@ -34,14 +34,9 @@ def fit_residual(p2p_21, vertices1, vertices2, evecs2, mass1, mass2, reflect: bo
     """RMS distance, relative to sqrt(area), between shape 2 moved by the best similarity
     transform (of the given hand) plus the best displacement in its first ``size``
     eigenfunctions, and the images of its vertices on shape 1."""
-    a1, a2 = float(np.sum(mass1)), float(np.sum(mass2))
-    x1 = (vertices1 - vertices1.mean(axis=0)) / np.sqrt(a1)
-    x2 = (vertices2 - vertices2.mean(axis=0)) / np.sqrt(a2)
-    y = x1[np.asarray(p2p_21)]
-    moved = _similarity(x2, y, reflect)
-    b = evecs2[:, :size] * np.sqrt(a2)
-    m2 = np.asarray(mass2) / a2
-    deformed = moved + b @ (b.T @ (m2[:, None] * (y - moved)))
+    a2 = float(np.sum(mass2))
+    y = _centred(vertices1, float(np.sum(mass1)))[np.asarray(p2p_21)]
+    deformed = smooth_fit(_centred(vertices2, a2), y, evecs2[:, :size] * np.sqrt(a2), np.asarray(mass2) / a2, reflect)
     return float(np.sqrt(np.mean(np.sum((y - deformed) ** 2, axis=1))))
 
 

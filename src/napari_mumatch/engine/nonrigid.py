@@ -33,6 +33,18 @@ def _similarity(x, y, reflect: bool):
     return scale * xc + my
 
 
+def _centred(vertices, area: float):
+    """Coordinates centred and divided by sqrt(area): the frame both fits work in."""
+    return (vertices - vertices.mean(axis=0)) / np.sqrt(area)
+
+
+def smooth_fit(x2, y, basis, m2, reflect: bool):
+    """``x2`` moved onto ``y`` by the best similarity transform (handedness fixed) plus the best
+    displacement spanned by ``basis`` (columns orthonormal for the weights ``m2``)."""
+    moved = _similarity(x2, y, reflect)
+    return moved + basis @ (basis.T @ (m2[:, None] * (y - moved)))
+
+
 def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, reflect: bool = False,
                    deform_sizes=DEFORM_SIZES, iterations: int = 2, spectral_weight: float = 0.01,
                    k: int | None = None, n_candidates: int = 16, features=None, feature_weight: float = 0.0):
@@ -72,8 +84,7 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
     """
     p2p = np.asarray(p2p_21, dtype=np.int64)
     a1, a2 = float(np.sum(mass1)), float(np.sum(mass2))
-    x1 = (vertices1 - vertices1.mean(axis=0)) / np.sqrt(a1)
-    x2 = (vertices2 - vertices2.mean(axis=0)) / np.sqrt(a2)
+    x1, x2 = _centred(vertices1, a1), _centred(vertices2, a2)
     k = evecs1.shape[1] if k is None else k
     ph1, ph2 = evecs1[:, :k] * np.sqrt(a1), evecs2[:, :k] * np.sqrt(a2)
     basis = evecs2[:, : max(deform_sizes)] * np.sqrt(a2)
@@ -87,9 +98,7 @@ def coupled_refine(p2p_21, vertices1, vertices2, evecs1, evecs2, mass1, mass2, r
     for size in deform_sizes:
         b = basis[:, :size]
         for _ in range(iterations):
-            y = x1[p2p]
-            moved = _similarity(x2, y, reflect)
-            deformed = moved + b @ (b.T @ (m2[:, None] * (y - moved)))
+            deformed = smooth_fit(x2, x1[p2p], b, m2, reflect)
             dist, cand = tree.query(deformed, k=n_candidates)
             cost = dist**2
             if spectral_weight > 0:
