@@ -100,3 +100,22 @@ def test_prepare_reports_unreadable_file(tmp_path, capsys):
 def test_console_script_runs():
     out = subprocess.run([sys.executable, "-m", "napari_mumatch.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and "napari-mumatch" in out.stdout
+
+
+def test_console_script_freezes_the_collector_only_when_asked():
+    """The console script (``run``) moves the imported objects out of the collector's reach
+    (a faster exit); ``main`` called in-process, as here and from the widgets, does not."""
+    import gc
+
+    gc.unfreeze()
+    assert main(["config", "--dump"]) == 0 and gc.get_freeze_count() == 0
+    try:
+        assert main(["config", "--dump"], freeze_gc=True) == 0
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
+    out = subprocess.run([sys.executable, "-c", "import sys, gc; from napari_mumatch import cli; "
+                          "sys.argv = ['mumatch', 'config', '--dump']; "
+                          "import atexit; atexit.register(lambda: print(gc.get_freeze_count() > 0)); cli.run()"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip().endswith("True"), out.stderr

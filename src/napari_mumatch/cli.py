@@ -445,7 +445,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, freeze_gc: bool = False) -> int:
+    """Run the ``mumatch`` command line; returns the exit code.
+
+    ``freeze_gc`` (the console script, :func:`run`): once the libraries are imported,
+    their objects are moved out of the garbage collector's reach with :func:`gc.freeze`.
+    The process ends with the command, so those objects are never garbage; without this,
+    the collections during the run and the interpreter's final ones walk the whole heap
+    of ~1000 imported modules: 0.3 s of a ~3 s ``mumatch match`` (docs/benchmarks.md).
+    Callers that run :func:`main` inside a longer-lived process (tests, the napari
+    widgets) leave it off.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -457,6 +467,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.func not in (cmd_config, cmd_sample):
             preload_extensions()
+        if freeze_gc:
+            import gc
+
+            gc.freeze()  # also before the preparation's fork, as the gc docs advise for forked children
         return int(args.func(args) or 0)
     except MumatchError as exc:
         print(f"mumatch: error: {exc}", file=sys.stderr)
@@ -469,6 +483,15 @@ def main(argv: list[str] | None = None) -> int:
             import signal
 
             signal.signal(signal.SIGTERM, previous)
+        if freeze_gc:
+            import gc
+
+            gc.freeze()  # what the command allocated is not collected at exit either
+
+
+def run() -> None:
+    """The ``mumatch`` console script and ``python -m napari_mumatch.cli``: :func:`main`, then exit."""
+    sys.exit(main(freeze_gc=True))
 
 
 EXTENSIONS = ("vtkmodules.vtkCommonCore", "pyvista", "pyacvd", "pymeshfix", "igl")
@@ -525,4 +548,4 @@ def _handle_sigterm():
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()
