@@ -9,6 +9,9 @@
     waiting for the GIL) that long. A watchdog thread samples the Qt thread's
     Python stack while a gap is open, so each long gap is reported with the
     innermost frames of the package (or of napari/vispy) that were running.
+(d) napari alone, as a baseline for (b): the surface layers of (a) re-added to the emptied
+    viewer with ``viewer.add_layer`` one per 300 ms, no plugin code and no worker running;
+    the time of each call and the heartbeat's gaps, as in (b).
 (c) The inspector answering mouse moves on a 20,000-vertex pair: two groomed
     buds resampled to 20,000 vertices, a nearest-point map between them (the
     inspector's cost does not depend on the map's quality), synthetic 3D mouse
@@ -173,7 +176,7 @@ def register_plugin():
         pm.register(npe2.PluginManifest.from_file(ROOT / "src" / "napari_mumatch" / "napari.yaml"))
 
 
-def pipeline(viewer, n_vertices: int, cache: str):
+def pipeline(viewer, n_vertices: int, cache: str, in_process: bool = False):
     """The sample through the docked widgets as napari makes them (File > Open Sample, Plugins menu)."""
     from napari.layers import Surface
 
@@ -184,6 +187,11 @@ def pipeline(viewer, n_vertices: int, cache: str):
     _, groom = viewer.window.add_plugin_dock_widget("napari-mumatch", "Surfaces from labels")
     _, match = viewer.window.add_plugin_dock_widget("napari-mumatch", "Match to reference")
     match.base_config = Config().replace("cache", folder=cache, enabled=True)
+    if in_process:  # the work on the worker thread of this process, as before the widgets' child interpreters
+        groom.use_process = match.use_process = False
+    else:  # their child interpreters have started: wait until they have connected and imported
+        for widget in (groom, match):
+            widget.child_process.wait_ready()
     groom._n.value = match._n.value = n_vertices
     wait_until(lambda: True)
     beat = Heartbeat()
@@ -203,6 +211,41 @@ def pipeline(viewer, n_vertices: int, cache: str):
             {"stage": f"match {len(surfaces) - 1} pairs + variance layer", "s": t2 - t1},
             {"stage": "total", "s": t2 - t0}]
     return rows, beat, len(surfaces)
+
+
+def napari_alone(viewer, tuples, spacing_ms: int = 300):
+    """Re-add layer-data tuples with napari's public API only, one per ``spacing_ms``; returns
+    the duration of each ``add_layer`` call and the heartbeat that ran meanwhile."""
+    from napari.layers import Layer
+    from qtpy.QtCore import QTimer
+
+    calls, timers = [], []
+
+    def add(t):
+        t0 = time.perf_counter()
+        viewer.add_layer(Layer.create(*t))
+        calls.append(time.perf_counter() - t0)
+
+    beat = Heartbeat()
+    beat.start()
+    for i, t in enumerate(tuples):
+        timer = QTimer()
+        timer.setSingleShot(True)
+        timer.timeout.connect(lambda t=t: add(t))
+        timer.start(spacing_ms * (i + 1))
+        timers.append(timer)
+    wait_until(lambda: len(calls) == len(tuples))
+    t_end = time.perf_counter()
+    wait_until(lambda: time.perf_counter() - t_end > 0.5)  # the last draws
+    beat.stop()
+    return calls, beat
+
+
+def print_gaps(beat):
+    print(table([beat.report()], floatfmt="{:.0f}"))
+    long = sorted(((beat.gaps[i], kind, where) for i, (kind, where) in beat.blockers.items()), reverse=True)[:10]
+    for gap, kind, where in long:
+        print(f"  {1000 * gap:6.0f} ms  {kind}: {where}")
 
 
 def inspector_pair(n_vertices: int = 20000):
@@ -293,6 +336,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 500 and a 5,000-vertex inspector pair")
     ap.add_argument("--events", type=int, default=200, help="synthetic mouse events for (c)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="run the widgets' work on their worker threads instead of their child interpreters")
     args = ap.parse_args()
     import napari
 
@@ -303,14 +348,23 @@ def main():
     wait_until(lambda: True)
     print("OpenGL:", gl_renderer(viewer))
     with tempfile.TemporaryDirectory() as cache:
-        rows, beat, n_surf = pipeline(viewer, n, cache)
-    print(f"\n(a) sample limb buds, {n_surf} surfaces at N = {n} (fresh cache), wall time")
+        rows, beat, n_surf = pipeline(viewer, n, cache, args.in_process)
+    where = "worker threads" if args.in_process else "child interpreters"
+    print(f"\n(a) sample limb buds, {n_surf} surfaces at N = {n} (fresh cache), the widgets' work in their {where}, "
+          "wall time")
     print(table(rows, floatfmt="{:.1f}"))
     print("\n(b) Qt thread during (a): heartbeat every 10 ms")
-    print(table([beat.report()], floatfmt="{:.0f}"))
-    long = sorted(((beat.gaps[i], kind, where) for i, (kind, where) in beat.blockers.items()), reverse=True)[:10]
-    for gap, kind, where in long:
-        print(f"  {1000 * gap:6.0f} ms  {kind}: {where}")
+    print_gaps(beat)
+    from napari.layers import Surface
+
+    tuples = [la.as_layer_data_tuple() for la in viewer.layers if isinstance(la, Surface)]
+    viewer.layers.clear()
+    wait_until(lambda: True)
+    calls, beat = napari_alone(viewer, tuples)
+    ms = ", ".join(f"{1000 * c:.0f}" for c in calls)
+    print(f"\n(d) napari alone: the {len(tuples)} surface layers of (a) re-added with viewer.add_layer, one per "
+          f"300 ms, nothing else running; add_layer calls (ms): {ms}")
+    print_gaps(beat)
     viewer.layers.clear()
     rows, hits, sizes = inspector_latency(viewer, n_insp, args.events)
     print(f"\n(c) inspector, pair of {sizes} vertices, {args.events} synthetic mouse moves "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -180,11 +181,14 @@ def test_cancel_adds_nothing(viewer_widget, qtbot):
     assert widget._status.value == "cancelled." and widget._run_btn.enabled and not widget._cancel_btn.enabled
 
 
-def test_surface_layers_are_built_in_the_worker(viewer_widget, ellipsoid, qtbot, monkeypatch):
-    """The worker builds the layer-data tuples; the main thread only adds the finished layers."""
+@pytest.mark.parametrize("use_process", [True, False])
+def test_surface_layers_are_built_in_the_worker(viewer_widget, ellipsoid, qtbot, monkeypatch, use_process):
+    """The worker builds the layer-data tuples (by default in the widget's child interpreter, so
+    never in this process; else on the worker thread); the main thread only adds the finished layers."""
     from napari_mumatch._widgets import groom as groom_module
 
     viewer, widget = viewer_widget
+    widget.use_process = use_process
     labels, spacing = ellipsoid
     viewer.add_labels(labels, scale=spacing, name="egg")
     widget._n.value = 300
@@ -196,7 +200,10 @@ def test_surface_layers_are_built_in_the_worker(viewer_widget, ellipsoid, qtbot,
     monkeypatch.setattr(widget, "_add_one", lambda item: added.append(item) or original(item))
     widget.run()
     qtbot.waitUntil(lambda: not widget.running, timeout=30000)
-    assert threads and threading.main_thread().ident not in threads
+    if use_process:
+        assert threads == [] and widget.child_process.alive and widget.child_process.pid != os.getpid()
+    else:
+        assert threads and threading.main_thread().ident not in threads
     [((v, f), meta, kind)] = added
     assert kind == "surface" and v.shape[1] == 3 and meta["name"] == "egg label 1"
     assert widget._status.value == "1 surface(s) from 1 label(s)."

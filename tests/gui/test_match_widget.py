@@ -243,19 +243,22 @@ def test_widget_matches_like_engine_and_adds_variance(viewer_widget, meshes, qtb
     assert "pixel" in widget._legend.value and widget._export_btn.enabled
 
 
-def test_rerun_uses_cache(viewer_widget, meshes, qtbot, monkeypatch):
+@pytest.mark.parametrize("use_process", [True, False])
+def test_rerun_uses_cache(viewer_widget, meshes, qtbot, monkeypatch, use_process):
     viewer, widget = viewer_widget
+    widget.use_process = use_process
     add_eggs(viewer, meshes)
     run_widget(widget, qtbot)
     first = widget.record
+    assert not first.result.reference.from_cache
     from napari_mumatch.engine import prepare as prep
 
     def fail(*a, **k):
         raise AssertionError("prepared again instead of using the cache")
 
-    monkeypatch.setattr(prep, "_compute", fail)
+    monkeypatch.setattr(prep, "_compute", fail)  # in this process (use_process False)
     run_widget(widget, qtbot)
-    assert widget.record is not first
+    assert widget.record is not first and widget.record.result.reference.from_cache
     np.testing.assert_array_equal(widget.record.result.std, first.result.std)
     assert sum(la.name.startswith("mean shape") for la in viewer.layers) == 1
 
@@ -384,14 +387,17 @@ def test_buttons_say_why_they_are_disabled(viewer_widget, meshes):
     assert widget._run_btn.enabled and "background" in widget._run_btn.tooltip
 
 
-def test_result_layers_are_computed_in_the_worker(viewer_widget, meshes, qtbot, monkeypatch):
+@pytest.mark.parametrize("use_process", [True, False])
+def test_result_layers_are_computed_in_the_worker(viewer_widget, meshes, qtbot, monkeypatch, use_process):
     """The main thread only adds finished layers: the mean shape's arrays and the aligned shapes (GPA)
-    are computed in the worker thread, and the layers arrive one per event-loop turn."""
+    are computed by the worker (by default in the widget's child interpreter, so never in this
+    process; else on the worker thread), and the layers arrive one per event-loop turn."""
     import threading
 
     from napari_mumatch._widgets import match as match_module
 
     viewer, widget = viewer_widget
+    widget.use_process = use_process
     add_eggs(viewer, meshes)
     widget._show_aligned.value = True
     threads = {}
@@ -405,7 +411,10 @@ def test_result_layers_are_computed_in_the_worker(viewer_widget, meshes, qtbot, 
     monkeypatch.setattr(widget, "_add_one", lambda item: added.append(item) or original(item))
     run_widget(widget, qtbot)
     main = threading.main_thread().ident
-    assert threads and all(main not in ids for ids in threads.values())
+    if use_process:
+        assert threads == {}
+    else:
+        assert threads and all(main not in ids for ids in threads.values())
     assert len(added) == 4  # 3 aligned + the mean, each a finished (data, meta, kind) tuple
     (v, f, std), meta, kind = added[-1]
     assert kind == "surface" and isinstance(std, np.ndarray) and std.shape == (len(v),)

@@ -12,6 +12,11 @@ one per event-loop turn (:meth:`WorkerRunner.add_layers_stepwise`), because addi
 napari layer costs tens of milliseconds (its vispy visual, layer list, controls) and
 adding eight in one callback froze the window for about a second (benchmarks/napari_gui.py).
 
+Where the work runs: widgets whose work is long and GIL-bound (grooming, matching) set
+``use_process`` and run their generator in a child interpreter of their own
+(:mod:`._process`, started with the widget); the thread worker then only relays its
+steps, so the engine never holds napari's GIL. The others run it on the worker thread.
+
 Progress is throttled: a worker may yield thousands of steps, and each update of the
 progress bar and the status label costs a relayout and repaint (about 100 ms each on
 this machine under load, benchmarks/napari_gui.py), so the widgets are updated at most
@@ -66,6 +71,39 @@ class Run:
 
 class WorkerRunner:
     """Start, follow and cancel one worker run at a time."""
+
+    #: Run the work in the widget's child interpreter (see the module docstring); tests that
+    #: patch engine functions in this process set it to False on their widget.
+    use_process = False
+    #: Modules the child imports as it starts (its first run then does not wait for them).
+    child_modules: tuple = ()
+
+    def start_child(self):
+        """Start this widget's child interpreter in the background (when ``use_process``)."""
+        if not self.use_process or getattr(self, "_child_process", None) is not None:
+            return
+        import weakref
+
+        from ._process import ChildProcess
+
+        child = self._child_process = ChildProcess(self.child_modules)
+        child.start()
+        weakref.finalize(self, child.close)
+
+    @property
+    def child_process(self):
+        """This widget's :class:`._process.ChildProcess`, or None (not ``use_process``, or not started)."""
+        return getattr(self, "_child_process", None)
+
+    def _launch_job(self, run, function, *args, **kwargs):
+        """Run the generator ``function(*args, stop=run.stop, **kwargs)`` in a worker: in the
+        widget's child interpreter when ``use_process``, else on the worker thread itself."""
+        if self.use_process:
+            self.start_child()
+            generator = self._child_process.relay(function, *args, stop=run.stop, **kwargs)
+        else:
+            generator = function(*args, stop=run.stop, **kwargs)
+        self._launch(run, generator)
 
     def _on_finished(self, run):
         """The run ended (returned, failed or cancelled): say so if cancelled, re-enable the buttons."""

@@ -211,6 +211,14 @@ def groom_layer_data(gen, labels_name: str, frame: dict, n_vertices: int = 0):
     return objects, [surface_layer_data(o, labels_name, frame, n_vertices) for o in objects if o.has_mesh]
 
 
+def groom_job(labels, spacing, settings: GroomSettings, labels_name: str, frame: dict, n_vertices: int = 0,
+              stop: Optional[threading.Event] = None):
+    """The widget's whole run: :func:`groom_surfaces` then :func:`groom_layer_data` (a generator
+    returning ``(objects, layer-data tuples)``; what the child interpreter runs)."""
+    return (yield from groom_layer_data(groom_surfaces(labels, spacing, settings, stop), labels_name, frame,
+                                        n_vertices))
+
+
 def object_notices(objects) -> list[tuple[str, str]]:
     """(level, one-line message) for every object that is not plainly "ok"; level is "info" or "warning"."""
     return [("info" if o.status == "empty" else "warning", o.message)
@@ -230,8 +238,12 @@ class _Run(Run):
 class GroomWidget(WorkerRunner, Container):
     """Surfaces from labels: groom the objects of a Labels layer into Surface layers."""
 
+    use_process = True  # grooming holds the GIL (scikit-image's marching cubes): see _runner
+    child_modules = GROOM_MODULES + ("napari_mumatch._widgets.groom",)
+
     def __init__(self, napari_viewer):
-        preload(GROOM_MODULES)
+        preload(GROOM_MODULES)  # the results' classes, unpickled on the worker thread
+        self.start_child()
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self._layer = ComboBox(label="Labels layer", choices=self._labels_choices,
@@ -317,8 +329,7 @@ class GroomWidget(WorkerRunner, Container):
         data = layer.data[0] if layer.multiscale else layer.data
         spacing = tuple(float(s) for s in layer.scale)
         run = _Run(labels_name=layer.name, frame=labels_frame(layer), n_vertices=settings.n_vertices)
-        self._launch(run, groom_layer_data(groom_surfaces(data, spacing, settings, run.stop), run.labels_name,
-                                           run.frame, run.n_vertices))
+        self._launch_job(run, groom_job, data, spacing, settings, run.labels_name, run.frame, run.n_vertices)
 
     def _on_returned(self, run: _Run, result):
         from napari.utils.notifications import show_info, show_warning

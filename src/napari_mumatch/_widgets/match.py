@@ -279,6 +279,19 @@ def match_layer_data(gen, frame=None, show_aligned: bool = False):
     return record, result_layer_data(record, frame, show_aligned)
 
 
+def match_job(reference, meshes: list, config: Config, folder=None, hubs: int = 0, frame=None,
+              show_aligned: bool = False, stop: Optional[threading.Event] = None):
+    """The widget's whole run (what the child interpreter runs): :func:`match_surfaces`, or
+    :func:`.match_batch.match_surfaces_batch` into ``folder``, then :func:`match_layer_data`."""
+    if folder is None:
+        gen = match_surfaces(reference, meshes, config, stop, hubs=hubs)
+    else:
+        from .match_batch import match_surfaces_batch
+
+        gen = match_surfaces_batch(reference, meshes, config, folder, stop, hubs=hubs)
+    return (yield from match_layer_data(gen, frame, show_aligned))
+
+
 def colorbar_rgba(colormap, width: int = 160, height: int = 12) -> np.ndarray:
     """A ``(height, width, 4)`` uint8 image of ``colormap`` (a napari Colormap) from low (left) to high."""
     rgba = np.asarray(colormap.map(np.linspace(0.0, 1.0, width)), dtype=np.float64)
@@ -349,8 +362,12 @@ class MatchWidget(WorkerRunner, Container):
     :data:`RECORDS`) and the mean-shape layer ``widget.mean_layer``.
     """
 
+    use_process = True  # preparing and matching hold the GIL for long stretches: see _runner
+    child_modules = MATCH_MODULES + GROOM_MODULES + ("napari_mumatch._widgets.match",)
+
     def __init__(self, napari_viewer):
-        preload(MATCH_MODULES + GROOM_MODULES)  # preparing resamples
+        preload(MATCH_MODULES + GROOM_MODULES)  # the results' classes, unpickled on the worker thread
+        self.start_child()
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
@@ -533,15 +550,8 @@ class MatchWidget(WorkerRunner, Container):
             show_error(str(exc))
             return
         run = _Run(reference=ref.name)
-        folder = self.results_folder
-        hubs = int(self._hubs.value)
-        if folder is None:
-            gen = match_surfaces(reference, meshes, config, run.stop, hubs=hubs)
-        else:
-            from .match_batch import match_surfaces_batch
-
-            gen = match_surfaces_batch(reference, meshes, config, folder, run.stop, hubs=hubs)
-        self._launch(run, match_layer_data(gen, layer_frame(ref), bool(self._show_aligned.value)))
+        self._launch_job(run, match_job, reference, meshes, config, self.results_folder, int(self._hubs.value),
+                         layer_frame(ref), bool(self._show_aligned.value))
 
     def _on_returned(self, run: _Run, result):
         from napari.utils.notifications import show_warning

@@ -1,0 +1,76 @@
+"""The widgets' child interpreter (napari_mumatch/_widgets/_process.py), without Qt."""
+
+import os
+import threading
+from pathlib import Path
+
+import pytest
+
+from napari_mumatch._widgets._process import ChildProcess
+from napari_mumatch.engine.errors import CancelledError, MumatchError
+
+from . import _child_jobs as jobs
+
+
+@pytest.fixture(scope="module")
+def child():
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])  # so that the child finds tests._child_jobs
+    c = ChildProcess()
+    c.start()
+    yield c
+    c.close()
+    if old is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = old
+
+
+def run(gen):
+    steps = []
+    try:
+        while True:
+            steps.append(next(gen))
+    except StopIteration as end:
+        return steps, end.value
+
+
+def test_steps_and_result_come_from_another_process(child):
+    steps, result = run(child.relay(jobs.count, 5, stop=threading.Event()))
+    assert [s[0] for s in steps] == [0, 1, 2, 3, 4] and result == 10
+    assert {s[1] for s in steps} == {child.pid} and child.pid != os.getpid()
+
+
+def test_errors_are_raised_here_and_the_child_goes_on(child):
+    pid = child.pid
+    with pytest.raises(MumatchError, match="failed at 2"):
+        run(child.relay(jobs.count, 5, stop=threading.Event(), fail_at=2))
+    with pytest.raises(ZeroDivisionError):
+        run(child.relay(jobs.bug, stop=threading.Event()))
+    assert run(child.relay(jobs.count, 3, stop=threading.Event()))[1] == 3 and child.pid == pid
+
+
+def test_stop_cancels_the_running_task(child):
+    stop = threading.Event()
+    gen = child.relay(jobs.count, 1000, stop=stop, pause=0.01)
+    assert next(gen)[0] == 0
+    stop.set()
+    with pytest.raises(CancelledError):
+        run(gen)
+    assert run(child.relay(jobs.count, 4, stop=threading.Event()))[1] == 6
+
+
+def test_an_abandoned_task_is_stopped_and_its_steps_dropped(child):
+    gen = child.relay(jobs.count, 1000, stop=threading.Event(), pause=0.01)
+    next(gen)
+    gen.close()  # as when napari's worker is quit
+    steps, result = run(child.relay(jobs.count, 3, stop=threading.Event()))
+    assert [s[0] for s in steps] == [0, 1, 2] and result == 3
+
+
+def test_a_dead_child_is_a_one_line_error_and_is_replaced(child):
+    with pytest.raises(MumatchError, match="stopped unexpectedly .exit code 3."):
+        run(child.relay(jobs.die, stop=threading.Event()))
+    assert not child.alive
+    steps, result = run(child.relay(jobs.count, 2, stop=threading.Event()))
+    assert result == 1 and steps[0][1] == child.pid
