@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from napari_mumatch._widgets._process import ChildProcess
+from napari_mumatch._widgets._process import ChildProcess, in_child_or_here
 from napari_mumatch.engine.errors import CancelledError, MumatchError
 
 from . import _child_jobs as jobs
@@ -36,6 +36,8 @@ def run(gen):
 
 
 def test_steps_and_result_come_from_another_process(child):
+    child.wait_ready()
+    assert child.alive
     steps, result = run(child.relay(jobs.count, 5, stop=threading.Event()))
     assert [s[0] for s in steps] == [0, 1, 2, 3, 4] and result == 10
     assert {s[1] for s in steps} == {child.pid} and child.pid != os.getpid()
@@ -74,3 +76,15 @@ def test_a_dead_child_is_a_one_line_error_and_is_replaced(child):
     assert not child.alive
     steps, result = run(child.relay(jobs.count, 2, stop=threading.Event()))
     assert result == 1 and steps[0][1] == child.pid
+
+
+@pytest.mark.parametrize("executable", ["/nonexistent/python", "/bin/false"])
+def test_no_child_means_the_work_is_done_here(monkeypatch, executable, caplog):
+    """When no child can start (not found; exits before connecting), the task runs in this process."""
+    monkeypatch.setattr("sys.executable", executable)
+    c = ChildProcess()
+    with pytest.raises(MumatchError, match="could not start the worker process"):
+        run(c.relay(jobs.count, 2, stop=threading.Event()))
+    steps, result = run(in_child_or_here(c, jobs.count, 3, stop=threading.Event()))
+    assert result == 3 and {s[1] for s in steps} == {os.getpid()}
+    assert "no worker process" in caplog.text

@@ -133,7 +133,7 @@ class ChildProcess:
             try:
                 self.ensure_started()
             except OSError as exc:
-                raise MumatchError(f"could not start the worker process ({exc}); see napari's console.") from None
+                raise MumatchError(f"could not start the worker process ({exc}).") from None
             task = next(self._ids)
             conn = self._conn
             conn.send(("run", task, function, args, kwargs))
@@ -166,6 +166,21 @@ class ChildProcess:
                     except OSError:
                         pass
                 raise
+
+
+def in_child_or_here(child: ChildProcess, function, *args, stop: threading.Event, **kwargs):
+    """:meth:`ChildProcess.relay`, or ``function`` itself on this thread when the child cannot be
+    started (e.g. an application bundle whose ``sys.executable`` is not Python): a warning is
+    logged and the work is done as before the child processes existed."""
+    try:
+        child.ensure_started()
+    except OSError as exc:
+        import logging
+
+        logging.getLogger("napari_mumatch").warning(
+            "no worker process (%s); working in napari's process instead.", exc)
+        return (yield from function(*args, stop=stop, **kwargs))
+    return (yield from child.relay(function, *args, stop=stop, **kwargs))
 
 
 # --------------------------------------------------------------------------- the child

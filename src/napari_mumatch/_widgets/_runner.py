@@ -99,8 +99,10 @@ class WorkerRunner:
         """Run the generator ``function(*args, stop=run.stop, **kwargs)`` in a worker: in the
         widget's child interpreter when ``use_process``, else on the worker thread itself."""
         if self.use_process:
+            from ._process import in_child_or_here
+
             self.start_child()
-            generator = self._child_process.relay(function, *args, stop=run.stop, **kwargs)
+            generator = in_child_or_here(self._child_process, function, *args, stop=run.stop, **kwargs)
         else:
             generator = function(*args, stop=run.stop, **kwargs)
         self._launch(run, generator)
