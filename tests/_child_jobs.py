@@ -27,3 +27,9 @@ def die(stop):
 def bug(stop):
     yield 1
     raise ZeroDivisionError("a bug")
+
+
+def carry(thing, stop):
+    """Yield the pid, return ``thing`` (for inputs that cannot be pickled)."""
+    yield os.getpid()
+    return thing

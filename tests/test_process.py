@@ -88,3 +88,11 @@ def test_no_child_means_the_work_is_done_here(monkeypatch, executable, caplog):
     steps, result = run(in_child_or_here(c, jobs.count, 3, stop=threading.Event()))
     assert result == 3 and {s[1] for s in steps} == {os.getpid()}
     assert "no worker process" in caplog.text
+
+
+def test_inputs_that_cannot_travel_are_worked_on_here(child, caplog):
+    lock = threading.Lock()  # not picklable
+    steps, result = run(in_child_or_here(child, jobs.count, 2, stop=threading.Event()))
+    assert {s[1] for s in steps} == {child.pid} and result == 1  # a normal task goes to the child
+    steps, result = run(in_child_or_here(child, jobs.carry, lock, stop=threading.Event()))
+    assert result is lock and steps == [os.getpid()] and "cannot be sent" in caplog.text

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import pickle
 import secrets
 import subprocess
 import sys
@@ -37,6 +38,10 @@ from pathlib import Path
 from ..engine.errors import MumatchError
 
 POLL_S = 0.05  # how often a waiting relay looks at its stop event
+
+
+class NotTransferable(Exception):
+    """A task's function or arguments cannot be pickled for the child (see :func:`in_child_or_here`)."""
 
 
 class ChildProcess:
@@ -136,7 +141,12 @@ class ChildProcess:
                 raise MumatchError(f"could not start the worker process ({exc}).") from None
             task = next(self._ids)
             conn = self._conn
-            conn.send(("run", task, function, args, kwargs))
+            try:  # pickled here (not inside send) so that what cannot travel is told apart from a dead child
+                payload = pickle.dumps(("run", task, function, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+            except (pickle.PicklingError, TypeError, AttributeError) as exc:
+                raise NotTransferable(str(exc)) from None
+            conn.send_bytes(payload)
+            del payload
             asked = False
             try:
                 while True:
@@ -155,7 +165,12 @@ class ChildProcess:
                     else:
                         raise value
             except (EOFError, OSError):
-                code = self._proc.wait() if self._proc is not None else None
+                code = None
+                if self._proc is not None:
+                    try:
+                        code = self._proc.wait(5.0)
+                    except subprocess.TimeoutExpired:
+                        pass
                 self.close()
                 raise MumatchError(f"the worker process stopped unexpectedly (exit code {code}), for instance "
                                    "out of memory; run again (a new one is started).") from None
@@ -172,15 +187,24 @@ def in_child_or_here(child: ChildProcess, function, *args, stop: threading.Event
     """:meth:`ChildProcess.relay`, or ``function`` itself on this thread when the child cannot be
     started (e.g. an application bundle whose ``sys.executable`` is not Python): a warning is
     logged and the work is done as before the child processes existed."""
+    import logging
+
+    log = logging.getLogger("napari_mumatch")
     try:
         child.ensure_started()
     except OSError as exc:
-        import logging
-
-        logging.getLogger("napari_mumatch").warning(
-            "no worker process (%s); working in napari's process instead.", exc)
+        log.warning("no worker process (%s); working in napari's process instead.", exc)
         return (yield from function(*args, stop=stop, **kwargs))
-    return (yield from child.relay(function, *args, stop=stop, **kwargs))
+    relayed = child.relay(function, *args, stop=stop, **kwargs)
+    try:
+        first = next(relayed)
+    except StopIteration as end:
+        return end.value
+    except NotTransferable as exc:
+        log.warning("the inputs cannot be sent to the worker process (%s); working in napari's process instead.", exc)
+        return (yield from function(*args, stop=stop, **kwargs))
+    yield first
+    return (yield from relayed)
 
 
 # --------------------------------------------------------------------------- the child
