@@ -89,6 +89,9 @@ class WorkerRunner:
         child = self._child_process = ChildProcess(self.child_modules)
         child.start()
         weakref.finalize(self, child.close)
+        native = getattr(self, "native", None)  # closing the viewer destroys the dock widget: the child goes too
+        if native is not None:
+            native.destroyed.connect(lambda *_: child.close())
 
     @property
     def child_process(self):

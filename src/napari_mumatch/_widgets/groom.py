@@ -243,7 +243,6 @@ class GroomWidget(WorkerRunner, Container):
 
     def __init__(self, napari_viewer):
         preload(GROOM_MODULES)  # the results' classes, unpickled on the worker thread
-        self.start_child()
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self._layer = ComboBox(label="Labels layer", choices=self._labels_choices,
@@ -267,6 +266,7 @@ class GroomWidget(WorkerRunner, Container):
         self._status = Label(value="", tooltip="What the last run did.")
         super().__init__(widgets=[self._layer, self._labels_edit, self._smooth, self._clean, self._n, self._run_btn,
                                   self._progress, self._cancel_btn, self._status])
+        self.start_child()  # in the background; its imports are done before the first run
         self._run_btn.changed.connect(self.run)
         self._cancel_btn.changed.connect(self.cancel)
         events = napari_viewer.layers.events

@@ -367,7 +367,6 @@ class MatchWidget(WorkerRunner, Container):
 
     def __init__(self, napari_viewer):
         preload(MATCH_MODULES + GROOM_MODULES)  # the results' classes, unpickled on the worker thread
-        self.start_child()
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
@@ -425,6 +424,7 @@ class MatchWidget(WorkerRunner, Container):
         super().__init__(widgets=[self._reference, self._targets, self._n, self._pmf, self._reflection,
                                   self._show_aligned, self._run_btn, self._progress, self._cancel_btn,
                                   self._colorbar, self._legend, self._export_btn, self._status])
+        self.start_child()  # in the background; its imports are done before the first run
         self._collapsible = self._make_collapsible()
         self._run_btn.changed.connect(self.run)
         self._cancel_btn.changed.connect(self.cancel)
