@@ -78,10 +78,14 @@ def test_a_dead_child_is_a_one_line_error_and_is_replaced(child):
     assert result == 1 and steps[0][1] == child.pid
 
 
-@pytest.mark.parametrize("executable", ["/nonexistent/python", "/bin/false"])
+@pytest.mark.parametrize("executable", ["/nonexistent/python", "/bin/false", "frozen"])
 def test_no_child_means_the_work_is_done_here(monkeypatch, executable, caplog):
-    """When no child can start (not found; exits before connecting), the task runs in this process."""
-    monkeypatch.setattr("sys.executable", executable)
+    """When no child can start (not found; exits before connecting; an application bundle), the
+    task runs in this process."""
+    if executable == "frozen":
+        monkeypatch.setattr("sys.frozen", True, raising=False)
+    else:
+        monkeypatch.setattr("sys.executable", executable)
     c = ChildProcess()
     with pytest.raises(MumatchError, match="could not start the worker process"):
         run(c.relay(jobs.count, 2, stop=threading.Event()))

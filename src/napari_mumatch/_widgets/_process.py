@@ -76,6 +76,8 @@ class ChildProcess:
     def _connect(self):
         from multiprocessing.connection import Client, Listener
 
+        if getattr(sys, "frozen", False):  # an application bundle: sys.executable would start the application
+            raise OSError("this application has no separate Python interpreter")
         key = secrets.token_bytes(32)
         with Listener(authkey=key) as listener:  # a Unix socket (a named pipe on Windows)
             env = dict(os.environ)
