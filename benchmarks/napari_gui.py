@@ -187,11 +187,10 @@ def pipeline(viewer, n_vertices: int, cache: str, in_process: bool = False):
     _, groom = viewer.window.add_plugin_dock_widget("napari-mumatch", "Surfaces from labels")
     _, match = viewer.window.add_plugin_dock_widget("napari-mumatch", "Match to reference")
     match.base_config = Config().replace("cache", folder=cache, enabled=True)
-    if in_process:  # the work on the worker thread of this process, as before the widgets' child interpreters
+    if in_process:  # the work on the worker thread of this process, as before the widgets' child interpreter
         groom.use_process = match.use_process = False
-    else:  # their child interpreters have started: wait until they have connected and imported
-        for widget in (groom, match):
-            widget.child_process.wait_ready()
+    else:  # their shared child interpreter has started: wait until it has connected and imported
+        match.child_process.wait_ready()
     groom._n.value = match._n.value = n_vertices
     wait_until(lambda: True)
     beat = Heartbeat()
@@ -337,7 +336,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="N = 500 and a 5,000-vertex inspector pair")
     ap.add_argument("--events", type=int, default=200, help="synthetic mouse events for (c)")
     ap.add_argument("--in-process", action="store_true",
-                    help="run the widgets' work on their worker threads instead of their child interpreters")
+                    help="run the widgets' work on their worker threads instead of their child interpreter")
     args = ap.parse_args()
     import napari
 
@@ -349,7 +348,7 @@ def main():
     print("OpenGL:", gl_renderer(viewer))
     with tempfile.TemporaryDirectory() as cache:
         rows, beat, n_surf = pipeline(viewer, n, cache, args.in_process)
-    where = "worker threads" if args.in_process else "child interpreters"
+    where = "worker threads" if args.in_process else "shared child interpreter"
     print(f"\n(a) sample limb buds, {n_surf} surfaces at N = {n} (fresh cache), the widgets' work in their {where}, "
           "wall time")
     print(table(rows, floatfmt="{:.1f}"))

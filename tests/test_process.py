@@ -2,6 +2,7 @@
 
 import os
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -100,3 +101,28 @@ def test_inputs_that_cannot_travel_are_worked_on_here(child, caplog):
     assert {s[1] for s in steps} == {child.pid} and result == 1  # a normal task goes to the child
     steps, result = run(in_child_or_here(child, jobs.carry, lock, stop=threading.Event()))
     assert result is lock and steps == [os.getpid()] and "cannot be sent" in caplog.text
+
+
+def test_a_second_task_waits_its_turn_and_can_be_cancelled_meanwhile(child):
+    """Widgets share one child: a run started while another is in it waits (cancellable), then runs."""
+    first = child.relay(jobs.count, 20, stop=threading.Event(), pause=0.01)
+    next(first)  # the first task now holds the child
+    out, stop = {}, threading.Event()
+
+    def waiting():
+        try:
+            run(child.relay(jobs.count, 2, stop=stop))
+        except CancelledError as exc:
+            out["error"] = str(exc)
+
+    t = threading.Thread(target=waiting)
+    t.start()
+    time.sleep(0.3)
+    stop.set()
+    t.join(10)
+    assert "before it started" in out["error"]
+    t = threading.Thread(target=lambda: out.update(result=run(child.relay(jobs.count, 3, stop=threading.Event()))[1]))
+    t.start()
+    assert run(first)[1] == sum(range(20))  # the first goes on undisturbed
+    t.join(30)
+    assert out["result"] == 3

@@ -5,9 +5,10 @@ of milliseconds at a time (scikit-image's marching cubes never releases it; the 
 garbage collector, triggered by the worker's allocations, holds it over napari's whole
 heap). On a thread of the napari process each such hold is a pause of the Qt thread: the
 window stops repainting and the mouse gets no answer (benchmarks/napari_gui.py, docs/benchmarks.md).
-So each widget runs its generator (:func:`.groom.groom_job`, :func:`.match.match_job`) in
-a child interpreter of its own, started with the widget and kept while it lives; the
-napari thread worker only relays the child's steps, waiting on a socket with the GIL released.
+So the widgets run their generators (:func:`.groom.groom_job`, :func:`.match.match_job`,
+:func:`.analysis.analyse_record`, :func:`.morph.morph_pair`) in one child interpreter shared by the widgets (``_runner``: started with the first, stopped
+when the last is destroyed); the napari thread worker only relays the child's steps,
+waiting on a socket with the GIL released.
 
 Why not a library: ``multiprocessing.Pool`` and ``concurrent.futures`` run functions,
 not generators (no progress steps) and cannot ask a running task to stop; their spawn
@@ -35,7 +36,7 @@ import sys
 import threading
 from pathlib import Path
 
-from ..engine.errors import MumatchError
+from ..engine.errors import CancelledError, MumatchError
 
 POLL_S = 0.05  # how often a waiting relay looks at its stop event
 
@@ -50,6 +51,7 @@ class ChildProcess:
     def __init__(self, preload=()):
         self._task_lock = threading.Lock()  # one task at a time
         self._start_lock = threading.Lock()
+        self._ensure_lock = threading.Lock()
         self._conn = None
         self._proc = None
         self._ids = itertools.count(1)
@@ -106,13 +108,14 @@ class ChildProcess:
 
     def ensure_started(self):
         """Start the child (or wait for :meth:`start`'s) unless it is running."""
-        with self._start_lock:
-            starting, self._starting = self._starting, None
-        if starting is not None:
-            starting.join()
-        if not self.alive:
-            self.close()
-            self._connect()
+        with self._ensure_lock:  # two widgets' workers must not start two children
+            with self._start_lock:
+                starting, self._starting = self._starting, None
+            if starting is not None:
+                starting.join()
+            if not self.alive:
+                self.close()
+                self._connect()
 
     def close(self):
         """Stop the child (when the widget goes)."""
@@ -136,7 +139,10 @@ class ChildProcess:
         """Run ``function(*args, stop=..., **kwargs)`` in the child: a generator yielding its steps
         and returning its return value; its exceptions are raised here. Setting ``stop``
         asks the child's task to stop. A child that dies raises a one-line MumatchError."""
-        with self._task_lock:
+        while not self._task_lock.acquire(timeout=POLL_S):  # another widget's run is in the child
+            if stop.is_set():
+                raise CancelledError("cancelled before it started (another run was in progress).")
+        try:
             try:
                 self.ensure_started()
             except OSError as exc:
@@ -183,6 +189,8 @@ class ChildProcess:
                     except OSError:
                         pass
                 raise
+        finally:
+            self._task_lock.release()
 
 
 def in_child_or_here(child: ChildProcess, function, *args, stop: threading.Event, **kwargs):

@@ -12,10 +12,10 @@ one per event-loop turn (:meth:`WorkerRunner.add_layers_stepwise`), because addi
 napari layer costs tens of milliseconds (its vispy visual, layer list, controls) and
 adding eight in one callback froze the window for about a second (benchmarks/napari_gui.py).
 
-Where the work runs: widgets whose work is long and GIL-bound (grooming, matching) set
-``use_process`` and run their generator in a child interpreter of their own
-(:mod:`._process`, started with the widget); the thread worker then only relays its
-steps, so the engine never holds napari's GIL. The others run it on the worker thread.
+Where the work runs: the widgets with long work (grooming, matching, analysis, morphing) set
+``use_process`` and run their generator in one child interpreter that they share
+(:mod:`._process`, started with the first of them, stopped when the last is destroyed); the
+thread worker then only relays its steps, so the engine never holds napari's GIL.
 
 Progress is throttled: a worker may yield thousands of steps, and each update of the
 progress bar and the status label costs a relayout and repaint (about 100 ms each on
@@ -49,6 +49,43 @@ MORPH_MODULES = ("napari_mumatch.engine.morph", "scipy.optimize", "threadpoolctl
 INSPECTOR_MODULES = ("napari_mumatch.engine.quality",)
 
 
+CHILD_MODULES = tuple(dict.fromkeys(GROOM_MODULES + MATCH_MODULES + ANALYSIS_MODULES + MORPH_MODULES + (
+    "napari_mumatch._widgets.groom", "napari_mumatch._widgets.match", "napari_mumatch._widgets.analysis",
+    "napari_mumatch._widgets.morph")))  # what the shared child imports as it starts
+
+
+class _SharedChild:
+    """One child interpreter for all the widgets of this process (``use_process``), started by the
+    first widget and stopped when the last one is destroyed: one process, not one per widget.
+    Runs of different widgets take turns in it (:meth:`._process.ChildProcess.relay`)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._child = None
+        self._users = 0
+
+    def join(self):
+        from ._process import ChildProcess
+
+        with self._lock:
+            if self._child is None:
+                self._child = ChildProcess(CHILD_MODULES)
+                self._child.start()
+            self._users += 1
+            return self._child
+
+    def leave(self):
+        with self._lock:
+            self._users -= 1
+            if self._users > 0 or self._child is None:
+                return
+            child, self._child = self._child, None
+        child.close()
+
+
+_SHARED = _SharedChild()
+
+
 def preload(modules) -> list[str]:
     """Import ``modules`` now (those that are installed); returns the ones that are not."""
     missing = []
@@ -72,30 +109,26 @@ class Run:
 class WorkerRunner:
     """Start, follow and cancel one worker run at a time."""
 
-    #: Run the work in the widget's child interpreter (see the module docstring); tests that
+    #: Run the work in the shared child interpreter (see the module docstring); tests that
     #: patch engine functions in this process set it to False on their widget.
     use_process = False
-    #: Modules the child imports as it starts (its first run then does not wait for them).
-    child_modules: tuple = ()
 
     def start_child(self):
-        """Start this widget's child interpreter in the background (when ``use_process``)."""
+        """Start (or join) the widgets' shared child interpreter in the background (when ``use_process``)."""
         if not self.use_process or getattr(self, "_child_process", None) is not None:
             return
-        import weakref
-
-        from ._process import ChildProcess
-
-        child = self._child_process = ChildProcess(self.child_modules)
-        child.start()
-        weakref.finalize(self, child.close)
-        native = getattr(self, "native", None)  # closing the viewer destroys the dock widget: the child goes too
+        self._child_process = _SHARED.join()
+        native = getattr(self, "native", None)  # closing the viewer destroys the dock widget
         if native is not None:
-            native.destroyed.connect(lambda *_: child.close())
+            native.destroyed.connect(lambda *_: _SHARED.leave())
+        else:
+            import weakref
+
+            weakref.finalize(self, _SHARED.leave)
 
     @property
     def child_process(self):
-        """This widget's :class:`._process.ChildProcess`, or None (not ``use_process``, or not started)."""
+        """The :class:`._process.ChildProcess` this widget uses, or None (not ``use_process``, or not started)."""
         return getattr(self, "_child_process", None)
 
     def _launch_job(self, run, function, *args, **kwargs):

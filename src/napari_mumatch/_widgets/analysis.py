@@ -242,6 +242,8 @@ class FollowsMatches:
 class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
     """Shape analysis of the latest matched collection: variance, PCA mode sliders, group test, difference map."""
 
+    use_process = True  # the permutation test's numpy work: see _runner
+
     def __init__(self, napari_viewer):
         from superqt.utils import qthrottled
 
@@ -283,6 +285,7 @@ class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
         super().__init__(widgets=[self._source, self._pick_btn, self._table, self._pattern, self._pattern_btn,
                                   self._perms, self._seed, self._group_a, self._group_b, self._kind, self._run_btn,
                                   self._progress, self._cancel_btn, self._anova, self._modes, self._status])
+        self.start_child()  # in the background; its imports are done before the first run
         self._throttled_mode = qthrottled(self._update_mode_layer, timeout=SLIDER_THROTTLE_MS)
         self._pick_btn.changed.connect(self.use_latest)
         self._pattern_btn.changed.connect(self.apply_pattern)
@@ -380,8 +383,8 @@ class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
                 show_error("choose two different groups for the difference map.")
                 return
         run = _Run(record=self.record)
-        self._launch(run, analyse_record(self.record.result, groups, int(self._perms.value), int(self._seed.value),
-                                         pair, run.stop))
+        self._launch_job(run, analyse_record, self.record.result, groups, int(self._perms.value),
+                         int(self._seed.value), pair)
 
     def _on_returned(self, run: _Run, analysis):
         if run.cancelled or self._failed(analysis):

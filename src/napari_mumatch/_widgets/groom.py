@@ -239,7 +239,6 @@ class GroomWidget(WorkerRunner, Container):
     """Surfaces from labels: groom the objects of a Labels layer into Surface layers."""
 
     use_process = True  # grooming holds the GIL (scikit-image's marching cubes): see _runner
-    child_modules = GROOM_MODULES + ("napari_mumatch._widgets.groom",)
 
     def __init__(self, napari_viewer):
         preload(GROOM_MODULES)  # the results' classes, unpickled on the worker thread

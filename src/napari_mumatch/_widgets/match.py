@@ -363,7 +363,6 @@ class MatchWidget(WorkerRunner, Container):
     """
 
     use_process = True  # preparing and matching hold the GIL for long stretches: see _runner
-    child_modules = MATCH_MODULES + GROOM_MODULES + ("napari_mumatch._widgets.match",)
 
     def __init__(self, napari_viewer):
         preload(MATCH_MODULES + GROOM_MODULES)  # the results' classes, unpickled on the worker thread

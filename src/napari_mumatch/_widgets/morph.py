@@ -146,6 +146,8 @@ class _Run(Run):
 class MorphWidget(FollowsMatches, WorkerRunner, Container):
     """Morph between two surfaces of the latest match, shown on the viewer's time slider."""
 
+    use_process = True  # the morph's optimisation: see _runner
+
     def __init__(self, napari_viewer):
         preload(MORPH_MODULES)  # not in the worker thread, where importing holds the GIL (see _runner)
         self._viewer = napari_viewer
@@ -172,6 +174,7 @@ class MorphWidget(FollowsMatches, WorkerRunner, Container):
         self._status = Label(value="", tooltip="What the last run did.")
         super().__init__(widgets=[self._source_label, self._pick_btn, self._source, self._target, self._steps,
                                   self._run_btn, self._progress, self._cancel_btn, self._gif_btn, self._status])
+        self.start_child()  # in the background; its imports are done before the first run
         self._pick_btn.changed.connect(self.use_latest)
         self._run_btn.changed.connect(self.run)
         self._cancel_btn.changed.connect(self.cancel)
@@ -216,8 +219,8 @@ class MorphWidget(FollowsMatches, WorkerRunner, Container):
         if self.record is None or self._run is not None:
             return
         run = _Run(record=self.record)
-        self._launch(run, morph_pair(self.record.result, self._source.value, self._target.value,
-                                     int(self._steps.value), run.stop))
+        self._launch_job(run, morph_pair, self.record.result, self._source.value, self._target.value,
+                         int(self._steps.value))
 
     def _on_returned(self, run: _Run, morphed):
         if run.cancelled or self._failed(morphed):
