@@ -126,3 +126,16 @@ def test_a_second_task_waits_its_turn_and_can_be_cancelled_meanwhile(child):
     assert run(first)[1] == sum(range(20))  # the first goes on undisturbed
     t.join(30)
     assert out["result"] == 3
+
+
+def test_close_returns_at_once_and_the_child_exits():
+    c = ChildProcess()
+    c.wait_ready()
+    proc = c._proc
+    t0 = time.perf_counter()
+    c.close()
+    assert time.perf_counter() - t0 < 0.5 and not c.alive
+    deadline = time.perf_counter() + 20
+    while proc.poll() is None and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert proc.returncode == 0

@@ -118,15 +118,12 @@ class ChildProcess:
                 self._connect()
 
     def close(self):
-        """Stop the child (when the widget goes)."""
+        """Stop the child (when the last widget goes); returns at once (it may be called on the Qt thread)."""
         conn, proc, self._conn, self._proc = self._conn, self._proc, None, None
         if conn is not None:
-            conn.close()  # the child's reader sees EOF and the child exits after its current step
+            conn.close()  # the child's reader sees EOF: its task is asked to stop and the child exits
         if proc is not None and proc.poll() is None:
-            try:
-                proc.wait(2.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            threading.Thread(target=_reap, args=(proc,), name="mumatch-child-reap", daemon=True).start()
 
     def wait_ready(self):
         """Block until the child runs and has imported its preload modules."""
@@ -191,6 +188,15 @@ class ChildProcess:
                 raise
         finally:
             self._task_lock.release()
+
+
+def _reap(proc, grace_s: float = 10.0):
+    """Wait for a closed child to exit (it stops at its task's next step); kill it after ``grace_s``."""
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def in_child_or_here(child: ChildProcess, function, *args, stop: threading.Event, **kwargs):
