@@ -247,7 +247,7 @@ class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
     def __init__(self, napari_viewer):
         from superqt.utils import qthrottled
 
-        preload(ANALYSIS_MODULES)  # not in the worker thread, where importing holds the GIL (see _runner)
+        preload(ANALYSIS_MODULES)  # the results' classes, unpickled on the worker thread (see _runner)
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
@@ -370,7 +370,7 @@ class AnalysisWidget(FollowsMatches, WorkerRunner, Container):
     # ------------------------------------------------------------- running
 
     def run(self, *_):
-        """Start the analysis in a worker thread."""
+        """Start the analysis in a worker (in the shared child interpreter)."""
         from napari.utils.notifications import show_error
 
         if self.record is None or self.running:

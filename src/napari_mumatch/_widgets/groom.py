@@ -205,7 +205,7 @@ def groom_layer_data(gen, labels_name: str, frame: dict, n_vertices: int = 0):
     """Run a :func:`groom_surfaces` generator; return ``(objects, layer-data tuples)``.
 
     Also a generator (progress passes through), so that the layer data is built in
-    the worker thread and the main thread only adds finished layers.
+    the worker (the shared child interpreter) and the main thread only adds finished layers.
     """
     objects = yield from gen
     return objects, [surface_layer_data(o, labels_name, frame, n_vertices) for o in objects if o.has_mesh]
@@ -310,7 +310,7 @@ class GroomWidget(WorkerRunner, Container):
     # ------------------------------------------------------------- running
 
     def run(self, *_):
-        """Start grooming the selected Labels layer in a worker thread."""
+        """Start grooming the selected Labels layer in a worker (in the shared child interpreter)."""
         from napari.utils.notifications import show_error
 
         layer = self._layer.value

@@ -7,7 +7,8 @@ Two parts, as in :mod:`.groom`:
   :class:`MatchRecord`), :func:`mean_shape_layer_data`,
   :func:`aligned_layer_data`, :func:`export_paths`, :func:`export_results`;
 - :class:`MatchWidget`, a magicgui container wiring them to the viewer: the
-  generator runs in a ``napari.qt.threading`` worker, which never touches layers
+  generator (:func:`match_job`) runs in the plugin's child interpreter, relayed by a
+  ``napari.qt.threading`` worker (see ``_runner``); it never touches layers
   but also builds the result layers' data (:func:`match_layer_data`: mean shape,
   its colours' contrast limits, aligned individuals); when it returns, the main
   thread only adds those finished layers, one per event-loop turn.
@@ -273,7 +274,7 @@ def match_layer_data(gen, frame=None, show_aligned: bool = False):
     """Run a :func:`match_surfaces` generator; return ``(record, result_layer_data(...))``.
 
     A generator too (progress passes through), so that the result layers are
-    computed in the worker thread and the main thread only adds them.
+    computed in the worker (the shared child interpreter) and the main thread only adds them.
     """
     record = yield from gen
     return record, result_layer_data(record, frame, show_aligned)
@@ -533,7 +534,7 @@ class MatchWidget(WorkerRunner, Container):
     # ------------------------------------------------------------- running
 
     def run(self, *_):
-        """Start matching in a worker thread."""
+        """Start matching in a worker (in the shared child interpreter)."""
         from napari.utils.notifications import show_error
 
         ref = self._reference.value

@@ -3,7 +3,7 @@
 When the widget is given a results folder, its run goes through the same code as
 ``mumatch batch``: the surfaces are written to ``FOLDER/meshes/`` as PLY files, the pairs
 to ``FOLDER/pairs.csv``, and :func:`~napari_mumatch.engine.batch.iter_batch` matches them in
-the widget's worker thread (``client=None``), keeping each pair's CSV and NPZ and a
+the widget's worker (``client=None``; the shared child interpreter), keeping each pair's CSV and NPZ and a
 manifest in ``FOLDER/results/``. Running again with the same surfaces and settings
 recomputes nothing (the batch resume), ``mumatch batch --status FOLDER/results`` reads the
 run, and ``mumatch analyze`` can reuse it. No Qt here: a generator of :class:`Progress`

@@ -149,7 +149,7 @@ class MorphWidget(FollowsMatches, WorkerRunner, Container):
     use_process = True  # the morph's optimisation: see _runner
 
     def __init__(self, napari_viewer):
-        preload(MORPH_MODULES)  # not in the worker thread, where importing holds the GIL (see _runner)
+        preload(MORPH_MODULES)  # the results' classes, unpickled on the worker thread (see _runner)
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
@@ -215,7 +215,7 @@ class MorphWidget(FollowsMatches, WorkerRunner, Container):
         return self._run is not None
 
     def run(self, *_):
-        """Start the morph in a worker thread."""
+        """Start the morph in a worker (in the shared child interpreter)."""
         if self.record is None or self._run is not None:
             return
         run = _Run(record=self.record)
