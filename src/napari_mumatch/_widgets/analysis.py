@@ -12,8 +12,9 @@ Two parts, as in :mod:`.match`:
   returning an :class:`Analysis`), :func:`combined_mode_shape`,
   :func:`variance_layer_data`, :func:`mode_layer_data`, :func:`difference_layer_data`,
   :func:`anova_text`;
-- :class:`AnalysisWidget`, wiring them to the viewer: the generator runs in a
-  ``napari.qt.threading`` worker that never touches layers.
+- :class:`AnalysisWidget`, wiring them to the viewer: the generator runs in the plugin's
+  child interpreter, relayed by a ``napari.qt.threading`` worker (see ``_runner``); it never
+  touches layers.
 
 The analysis layers hold the aligned coordinates themselves (``layer.vertices``
 is the engine's mean or mode shape); they are placed beside the reference by

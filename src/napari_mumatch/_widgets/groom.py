@@ -7,7 +7,8 @@ The work is done by :func:`.engine.grooming.groom_labels` and
   generator yielding :class:`Progress` and returning the groomed objects),
   :func:`surface_layer_data`, :func:`labels_frame`, :func:`object_notices`;
 - :class:`GroomWidget`, a magicgui container that only wires those to the
-  viewer: the generator runs in a ``napari.qt.threading`` worker, which also
+  viewer: the generator (:func:`groom_job`) runs in the plugin's child interpreter,
+  relayed by a ``napari.qt.threading`` worker (see ``_runner``), and also
   builds the layer-data tuples (:func:`groom_layer_data`); when it returns, the
   main thread only adds the finished layers, one per event-loop turn (a
   cancelled run returns nothing, so it adds nothing).

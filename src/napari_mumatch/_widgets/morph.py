@@ -4,7 +4,8 @@ Source and target are two surfaces of a "Match to reference" run
 (:data:`.match.RECORDS`); both are taken in the reference's vertex order
 (``result.corresponded``), so they share the reference's faces. The engine's
 :func:`..engine.morph.morph` (rigid alignment of the target onto the source
-without scaling, then the path of paper eq. 17) runs in a thread worker.
+without scaling, then the path of paper eq. 17) runs in the plugin's child interpreter,
+relayed by a thread worker (see ``_runner``).
 
 The frames are shown as one Surface layer with a leading time coordinate: the
 vertices of all frames are stacked as ``(t, z, y, x)`` rows and the faces of
