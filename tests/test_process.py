@@ -139,3 +139,12 @@ def test_close_returns_at_once_and_the_child_exits():
     while proc.poll() is None and time.perf_counter() < deadline:
         time.sleep(0.05)
     assert proc.returncode == 0
+
+
+def test_closing_during_a_task_cancels_it():
+    c = ChildProcess()
+    gen = c.relay(jobs.count, 1000, stop=threading.Event(), pause=0.01)
+    next(gen)
+    c.close()  # as when the last widget is destroyed mid-run
+    with pytest.raises(CancelledError, match="widgets were closed"):
+        run(gen)

@@ -170,6 +170,8 @@ class ChildProcess:
                     else:
                         raise value
             except (EOFError, OSError):
+                if self._conn is not conn:  # closed here (the last widget went) while the task ran
+                    raise CancelledError("stopped: the plugin's widgets were closed.") from None
                 code = None
                 if self._proc is not None:
                     try:
