@@ -148,3 +148,17 @@ def test_closing_during_a_task_cancels_it():
     c.close()  # as when the last widget is destroyed mid-run
     with pytest.raises(CancelledError, match="widgets were closed"):
         run(gen)
+
+
+def test_a_process_without_the_key_is_never_talked_to(monkeypatch):
+    import multiprocessing.connection as mpc
+    from multiprocessing import AuthenticationError
+
+    def stranger(self):
+        raise AuthenticationError("digest received was wrong")
+
+    monkeypatch.setattr(mpc.Listener, "accept", stranger)
+    c = ChildProcess()
+    with pytest.raises(MumatchError, match="without the key"):
+        run(c.relay(jobs.count, 1, stop=threading.Event()))
+    assert not c.alive

@@ -76,6 +76,7 @@ class ChildProcess:
         return None if self._proc is None else self._proc.pid
 
     def _connect(self):
+        from multiprocessing import AuthenticationError
         from multiprocessing.connection import Client, Listener
 
         if getattr(sys, "frozen", False):  # an application bundle: sys.executable would start the application
@@ -99,8 +100,13 @@ class ChildProcess:
                         pass
 
             threading.Thread(target=unblock, name="mumatch-child-watch", daemon=True).start()
-            conn = listener.accept()
-            connected.set()
+            try:
+                conn = listener.accept()
+            except AuthenticationError as exc:  # not our child: never talk to it
+                proc.kill()
+                raise OSError(f"a process without the key connected ({exc})") from None
+            finally:
+                connected.set()
         if proc.poll() is not None:
             conn.close()
             raise OSError(f"it exited with code {proc.returncode} before it started")
