@@ -48,8 +48,9 @@ def test_errors_are_raised_here_and_the_child_goes_on(child):
     pid = child.pid
     with pytest.raises(MumatchError, match="failed at 2"):
         run(child.relay(jobs.count, 5, stop=threading.Event(), fail_at=2))
-    with pytest.raises(ZeroDivisionError):
+    with pytest.raises(ZeroDivisionError) as info:
         run(child.relay(jobs.bug, stop=threading.Event()))
+    assert "_child_jobs.py" in "".join(info.value.__notes__)  # where the bug is, in the child
     assert run(child.relay(jobs.count, 3, stop=threading.Event()))[1] == 3 and child.pid == pid
 
 

@@ -156,10 +156,10 @@ class ChildProcess:
                 payload = pickle.dumps(("run", task, function, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
             except (pickle.PicklingError, TypeError, AttributeError) as exc:
                 raise NotTransferable(str(exc)) from None
-            conn.send_bytes(payload)
-            del payload
             asked = False
             try:
+                conn.send_bytes(payload)
+                del payload
                 while True:
                     if stop.is_set() and not asked:
                         conn.send(("stop", task))
@@ -285,6 +285,10 @@ def _child(address: str, preload: str):
                     send("return", task, end.value)
                     break
         except BaseException as exc:  # handed to the parent, which raises it
+            if not isinstance(exc, MumatchError):  # a bug: keep where it happened in the child
+                import traceback
+
+                exc.add_note("in the plugin's worker process:\n" + "".join(traceback.format_tb(exc.__traceback__)))
             send("raise", task, _picklable(exc))
         finally:
             stops.pop(task, None)
