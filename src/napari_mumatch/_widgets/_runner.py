@@ -38,7 +38,9 @@ PROGRESS_INTERVAL_MS = 100  # at most one progress-bar / status update per inter
 
 # Modules the workers use, imported lazily by the engine. Imported by a worker thread they hold
 # the GIL while their extension libraries load (vtk through pyvista: seconds), which froze the Qt
-# thread mid-run (benchmarks/napari_gui.py); so the widgets import them when they are created.
+# thread mid-run (benchmarks/napari_gui.py); so the widgets import them when they are created:
+# in the child interpreter when the work runs there, and in napari's process only the package's
+# own modules, which the results are unpickled into (WorkerRunner.preload_for_results).
 GROOM_MODULES = ("napari_mumatch.engine.grooming", "napari_mumatch.engine.resample", "skimage.measure",
                  "pymeshfix", "igl", "pyvista", "pyacvd")
 MATCH_MODULES = ("napari_mumatch.engine.cache", "napari_mumatch.engine.prepare", "napari_mumatch.engine.match",
@@ -126,6 +128,14 @@ class WorkerRunner:
 
             weakref.finalize(self, _SHARED.leave)
 
+    def preload_for_results(self, modules):
+        """Import ``modules`` in this process: only the package's own ones when the work runs in
+        the child (the results' classes; vtk, pyvista and the other compiled libraries then stay
+        out of napari's process), all of them otherwise (see :func:`preload`)."""
+        if self.use_process:
+            modules = [m for m in modules if m.startswith("napari_mumatch.")]
+        return preload(modules)
+
     @property
     def child_process(self):
         """The :class:`._process.ChildProcess` this widget uses, or None (not ``use_process``, or not started)."""
@@ -133,7 +143,7 @@ class WorkerRunner:
 
     def _launch_job(self, run, function, *args, **kwargs):
         """Run the generator ``function(*args, stop=run.stop, **kwargs)`` in a worker: in the
-        widget's child interpreter when ``use_process``, else on the worker thread itself."""
+        shared child interpreter when ``use_process``, else on the worker thread itself."""
         if self.use_process:
             from ._process import in_child_or_here
 

@@ -32,7 +32,7 @@ import numpy as np
 from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, LineEdit, ProgressBar, PushButton,
                               SpinBox)
 
-from ._runner import GROOM_MODULES, Run, WorkerRunner, preload
+from ._runner import GROOM_MODULES, Run, WorkerRunner
 from ..engine.config import GroomConfig, ResampleConfig
 from ..engine.errors import CancelledError, ConfigError, MumatchError
 
@@ -242,7 +242,7 @@ class GroomWidget(WorkerRunner, Container):
     use_process = True  # grooming holds the GIL (scikit-image's marching cubes): see _runner
 
     def __init__(self, napari_viewer):
-        preload(GROOM_MODULES)  # the results' classes, unpickled on the worker thread
+        self.preload_for_results(GROOM_MODULES)  # the results' classes, unpickled on the worker thread
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self._layer = ComboBox(label="Labels layer", choices=self._labels_choices,

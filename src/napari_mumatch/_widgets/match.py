@@ -32,7 +32,7 @@ from magicgui.widgets import (CheckBox, ComboBox, Container, FileEdit, FloatSpin
                               Select, SpinBox)
 
 from ._layers import layer_key, same_layer, unwrap
-from ._runner import GROOM_MODULES, MATCH_MODULES, Run, WorkerRunner, preload
+from ._runner import GROOM_MODULES, MATCH_MODULES, Run, WorkerRunner
 from ..engine.config import Config, MatchConfig, ResampleConfig
 from ..engine.errors import CancelledError, MumatchError
 
@@ -366,7 +366,7 @@ class MatchWidget(WorkerRunner, Container):
     use_process = True  # preparing and matching hold the GIL for long stretches: see _runner
 
     def __init__(self, napari_viewer):
-        preload(MATCH_MODULES + GROOM_MODULES)  # the results' classes, unpickled on the worker thread
+        self.preload_for_results(MATCH_MODULES + GROOM_MODULES)  # the results' classes, unpickled on the worker thread
         self._viewer = napari_viewer
         self._run: Optional[_Run] = None
         self.record: Optional[MatchRecord] = None
